@@ -1,0 +1,30 @@
+"""The project's exception tree.
+
+::
+
+    AirbrakeDiagError            root: anything this package raises on purpose
+     +-- ConfigError             a configuration file or value is unusable (fatal at start-up)
+     +-- InputDataError          an input file (CSV, log) is malformed; says file, row, column
+     +-- ScenarioError           an unknown scenario or a fault specification that makes no sense
+
+The command line turns any of these into a one-line message and exit status 2; anything else
+is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+
+class AirbrakeDiagError(Exception):
+    """Root of every exception this package raises on purpose."""
+
+
+class ConfigError(AirbrakeDiagError):
+    """A configuration file or value cannot be used."""
+
+
+class InputDataError(AirbrakeDiagError):
+    """An input data file is malformed."""
+
+
+class ScenarioError(AirbrakeDiagError):
+    """An unknown scenario name or an impossible fault specification."""

@@ -1,0 +1,220 @@
+"""The fault-free brake model as an object that advances to a requested time.
+
+Pure: no clock, no I/O. Time is an argument. Inputs are held (zero-order hold) from the time
+they are set until the next :meth:`BrakeModel.set_inputs`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from airbrake_diag.model import kernel
+from airbrake_diag.model.params import ModelParams
+
+
+class ValvePhase(IntEnum):
+    """Treadle valve phase, (4.5)-(4.7): hold x_pp = x_pt, apply x_pp > x_pt, exhaust x_pp < x_pt."""
+
+    HOLD = kernel.PHASE_HOLD
+    APPLY = kernel.PHASE_APPLY
+    EXHAUST = kernel.PHASE_EXHAUST
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+@dataclass(frozen=True)
+class ModelState:
+    """A snapshot of the model at ``t_s`` [s]; pressures absolute [Pa]."""
+
+    t_s: float
+    chamber_pa: float
+    pushrod_m: float
+    valve_phase: ValvePhase
+    chamber_phase: int
+    inlet_opening_m: float
+    exhaust_opening_m: float
+    mass_flow_kg_s: float
+    supply_pa: float
+    secondary_chamber_pa: float
+    secondary_valve_phase: ValvePhase
+
+
+class BrakeModel:
+    """One treadle valve feeding a primary (and optionally a secondary) brake chamber.
+
+    Parameters
+    ----------
+    params : ModelParams
+        Model parameters (Table I, assumptions, faults).
+    t0_s : float
+        Initial time [s].
+    chamber_pa : float, optional
+        Initial chamber pressure [Pa abs]; atmospheric by default (brakes released).
+    supply_pa : float, optional
+        Initial regulated supply pressure [Pa abs]; in reservoir mode the reservoir starts at
+        ``params.supply.reservoir_initial_pa`` unless this is given.
+    """
+
+    def __init__(self, params: ModelParams, t0_s: float = 0.0, chamber_pa: float | None = None,
+                 supply_pa: float | None = None) -> None:
+        self.params = params
+        self._prm = params.kernel_vector()
+        self._dt = params.numerics.dt_s
+        self._p_atm = params.flow.p_atm_pa
+        self._reservoir = params.supply.mode == "reservoir"
+        self.t_s = float(t0_s)
+        p0 = self._p_atm if chamber_pa is None else float(chamber_pa)
+        if self._reservoir:
+            p_res = params.supply.reservoir_initial_pa if supply_pa is None else float(supply_pa)
+        else:
+            p_res = self._p_atm
+        self._state = np.zeros(kernel.N_STATE)
+        self._state[kernel.S_PB] = p0
+        self._state[kernel.S_PSD] = p0
+        self._state[kernel.S_PRES] = p_res
+        self._state[kernel.S_COMP] = 0.0
+        self._diag = np.zeros(kernel.N_DIAG)
+        #: accumulated port masses [kg]: primary inlet, exhaust, leak; secondary inlet,
+        #: exhaust, leak (positive into the chamber)
+        self.port_mass_kg = np.zeros(6)
+        self.steps = 0
+        self._f_p = 0.0
+        self._x_p = 0.0
+        self._p_supply = p_res if self._reservoir else (
+            self._p_atm if supply_pa is None else float(supply_pa))
+        self._state[kernel.S_XPE] = 0.0
+        self._refresh_phase()
+
+    # ------------------------------------------------------------------ inputs
+    def set_inputs(self, pedal_force_n: float, plunger_m: float,
+                   supply_pa: float | None = None) -> None:
+        """Set the inputs held from now on.
+
+        ``pedal_force_n`` F_p [N], ``plunger_m`` x_p [m], ``supply_pa`` regulated supply P_s
+        [Pa abs] (ignored in reservoir mode, where the reservoir state is the supply).
+        """
+        self._f_p = float(pedal_force_n)
+        self._x_p = float(plunger_m)
+        if supply_pa is not None:
+            self._p_supply = float(supply_pa)
+        self._refresh_phase()
+
+    # ----------------------------------------------------------------- advance
+    def advance_to(self, t_s: float) -> int:
+        """Integrate to time ``t_s`` [s] with the held inputs; returns the RK4 steps taken.
+
+        A time earlier than the model's own is a no-op (returns 0): the caller decides what a
+        backwards timestamp means.
+        """
+        span = float(t_s) - self.t_s
+        if span <= 0.0:
+            return 0
+        n = kernel.advance(self._state, self._f_p, self._x_p, self._p_supply, span, self._dt,
+                           self._prm, self._diag, self.port_mass_kg)
+        self.t_s = float(t_s)
+        self.steps += n
+        return n
+
+    def reset_chamber(self, chamber_pa: float, secondary_pa: float | None = None) -> None:
+        """Resynchronise the chamber pressure [Pa abs] to a measurement (after a data gap)."""
+        self._state[kernel.S_PB] = float(chamber_pa)
+        if secondary_pa is not None:
+            self._state[kernel.S_PSD] = float(secondary_pa)
+        self._refresh_phase()
+
+    def _refresh_phase(self) -> None:
+        x_pv, x_ppe, x_sv, x_rpe, _ = kernel.treadle_valve(
+            self._state[kernel.S_PB], self._state[kernel.S_PSD], self.supply_pa, self._f_p,
+            self._x_p, self._state[kernel.S_XPE], self._prm)
+        self._state[kernel.S_PHASE] = kernel._phase(x_pv, x_ppe)
+        if self._state[kernel.S_PHASE] != kernel.PHASE_EXHAUST:
+            self._state[kernel.S_XPE] = self._x_p
+        if self.params.secondary.enabled:
+            self._state[kernel.S_PHASE2] = kernel._phase(x_sv, x_rpe)
+        # flows at the current state, so that mass_flow_kg_s is meaningful before a step
+        kernel.derivatives(self._state[kernel.S_PB], self._state[kernel.S_PSD],
+                           self._state[kernel.S_PRES], self._f_p, self._x_p, self._p_supply,
+                           self._state[kernel.S_XPE], self._state[kernel.S_COMP], self._prm,
+                           self._diag)
+
+    # -------------------------------------------------------------- read-outs
+    @property
+    def chamber_pa(self) -> float:
+        """Primary chamber pressure P_b [Pa abs]."""
+        return float(self._state[kernel.S_PB])
+
+    @property
+    def secondary_chamber_pa(self) -> float:
+        """Secondary chamber pressure P_sd [Pa abs] (equals P_b's start value when off)."""
+        return float(self._state[kernel.S_PSD])
+
+    @property
+    def supply_pa(self) -> float:
+        """Supply pressure P_s [Pa abs] feeding the valve (reservoir or regulated)."""
+        return float(self._state[kernel.S_PRES]) if self._reservoir else self._p_supply
+
+    @property
+    def pushrod_m(self) -> float:
+        """Push-rod stroke x_b [m], (4.58)."""
+        c = self.params.chamber
+        return float(kernel.pushrod_stroke(self.chamber_pa, self._p_atm, c.a_b_m2, c.f_kbi_n,
+                                           c.k_b_n_per_m, c.x_bmax_m))
+
+    @property
+    def chamber_phase(self) -> int:
+        """Chamber volume phase of (4.55): 1 before push-out, 2 stroking, 3 at shoe contact."""
+        c = self.params.chamber
+        return int(kernel.chamber_phase(self.chamber_pa, self._p_atm, c.a_b_m2, c.f_kbi_n,
+                                        c.k_b_n_per_m, c.x_bmax_m))
+
+    @property
+    def valve_phase(self) -> ValvePhase:
+        """Primary valve phase at the end of the last step."""
+        return ValvePhase(int(self._state[kernel.S_PHASE]))
+
+    @property
+    def secondary_valve_phase(self) -> ValvePhase:
+        return ValvePhase(int(self._state[kernel.S_PHASE2]))
+
+    @property
+    def inlet_opening_m(self) -> float:
+        """Primary inlet opening x_pv after the lift bound [m], step average, (4.8)/(4.51)."""
+        return float(self._diag[kernel.D_XIN])
+
+    @property
+    def exhaust_opening_m(self) -> float:
+        """Primary exhaust opening x_ppe after the lift bound [m], step average, (4.17)/(4.51)."""
+        return float(self._diag[kernel.D_XEX])
+
+    @property
+    def mass_flow_kg_s(self) -> float:
+        """Net mass flow into the primary chamber [kg/s] over the last step (inlet+exhaust+leak)."""
+        d = self._diag
+        return float(d[kernel.D_MIN] + d[kernel.D_MEX] + d[kernel.D_MLEAK])
+
+    @property
+    def leak_mass_flow_kg_s(self) -> float:
+        """Leak mass flow of the primary chamber [kg/s], negative out of it."""
+        return float(self._diag[kernel.D_MLEAK])
+
+    def chamber_air_mass_kg(self) -> float:
+        """Air mass in the primary chamber [kg], (4.52) with the T_b of the current phase."""
+        if self.valve_phase == ValvePhase.EXHAUST:
+            p_o, t_o = self._p_atm, self.params.flow.t_atm_k
+        else:
+            p_o, t_o = self.supply_pa, self.params.flow.t_o_k
+        return float(kernel.chamber_air_mass(self.chamber_pa, p_o, t_o, self._prm))
+
+    def snapshot(self) -> ModelState:
+        return ModelState(
+            t_s=self.t_s, chamber_pa=self.chamber_pa, pushrod_m=self.pushrod_m,
+            valve_phase=self.valve_phase, chamber_phase=self.chamber_phase,
+            inlet_opening_m=self.inlet_opening_m, exhaust_opening_m=self.exhaust_opening_m,
+            mass_flow_kg_s=self.mass_flow_kg_s, supply_pa=self.supply_pa,
+            secondary_chamber_pa=self.secondary_chamber_pa,
+            secondary_valve_phase=self.secondary_valve_phase)

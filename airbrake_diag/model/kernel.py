@@ -1,0 +1,436 @@
+"""Compiled right-hand side and RK4 integrator of the thesis model.
+
+Every function here is pure and compiled with numba: no clock, no I/O. Parameters arrive as a
+flat float64 vector whose layout is :data:`PARAM_NAMES` (built by
+:meth:`airbrake_diag.model.params.ModelParams.kernel_vector`), the state as a float64 vector
+whose layout is :data:`STATE_NAMES`. Pressures are absolute [Pa], lengths [m], areas [m^2],
+forces [N], masses [kg], times [s].
+
+Equation numbers refer to chapter IV of S. C. Subramanian's thesis (``shared/thesis.txt``).
+
+Modelling choices the thesis leaves open (also listed in ``docs/model.md``):
+
+* (4.15) and (4.17) are algebraic (inertia neglected), so the valve openings are functions of
+  the chamber pressure and the inputs. They are evaluated at every RK4 stage, which makes the
+  right-hand side continuous through apply -> hold -> exhaust (the openings pass through zero)
+  and lets a phase change fall inside a step without a special case.
+* x_pe of (4.17), the plunger displacement "from its equilibrium position at the start of the
+  exhaust phase", is measured from the plunger position at the last step that was not in the
+  exhaust phase, taken positive when the plunger retracts. It is the only discrete valve state;
+  it is updated between steps, never inside one.
+* The valve travel is bounded by a physical lift (``inlet_lift_max_m``, ``exhaust_lift_max_m``)
+  and the curtain areas of (4.51) are scaled by an effective line flow-area factor.
+* The chamber temperature follows the isentropic relation (4.44) from the stagnation state of
+  the current phase, exactly as (4.65) does: supply (P_s, T_o) while the inlet is open or the
+  valve holds, atmosphere (P_atm, T_atm) while it exhausts.
+* Every RK4 stage is clamped to the physically reachable interval: a chamber is never below
+  atmosphere nor above the higher of supply and its own pressure. The flow function has an
+  infinite slope at P_b = P_o (the square root in (4.66)), so unclamped stages overshoot.
+* Inputs (pedal force, plunger displacement, regulated supply) are held over a step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+PARAM_NAMES = (
+    # primary circuit, Table I
+    "a_pv_m2", "a_pv1_m2", "a_pp_m2", "k_ss_n_per_m", "f_1_n", "k_2_n_per_m", "l_1_n",
+    "l_2_n_per_m", "x_pt_m", "r_pv_m", "r_pp_m", "inlet_lift_max_m", "exhaust_lift_max_m",
+    # chamber
+    "a_b_m2", "k_b_n_per_m", "f_kbi_n", "v_o1_m3", "x_bmax_m",
+    # flow
+    "c_d", "gamma", "r_j_per_kg_k", "t_o_k", "t_atm_k", "p_atm_pa", "line_area_factor",
+    # secondary circuit (assumptions)
+    "secondary_enabled", "a_rp_m2", "a_rp_prime_m2", "a_sv_m2", "k_rp_n_per_m", "k_4_n_per_m",
+    "f_3_n", "f_krpie_n", "x_st_m", "x_contact_gap_m", "r_sv_m", "r_rp_m",
+    # supply
+    "reservoir_mode", "reservoir_volume_m3", "reservoir_t_k", "compressor_enabled",
+    "compressor_mass_flow_kg_s", "governor_cut_in_pa", "governor_cut_out_pa",
+    # faults
+    "leak_area_m2", "flow_area_scale", "secondary_leak_area_m2",
+)
+_P = {name: i for i, name in enumerate(PARAM_NAMES)}
+N_PARAMS = len(PARAM_NAMES)
+
+(A_PV, A_PV1, A_PP, K_SS, F_1, K_2, L_1, L_2, X_PT, R_PV, R_PP, LIFT_IN, LIFT_EX,
+ A_B, K_B, F_KBI, V_O1, X_BMAX,
+ C_D, GAMMA, R_GAS, T_O, T_ATM, P_ATM, LINE_FACTOR,
+ SEC_ON, A_RP, A_RPP, A_SV, K_RP, K_4, F_3, F_KRPIE, X_ST, X_GAP, R_SV, R_RP,
+ RES_MODE, V_RES, T_RES, COMP_ON, COMP_MDOT, GOV_IN, GOV_OUT,
+ LEAK_A, FLOW_SCALE, LEAK2_A) = range(N_PARAMS)
+
+STATE_NAMES = (
+    "p_b_pa",            # primary chamber pressure, absolute
+    "p_sd_pa",           # secondary chamber pressure, absolute
+    "p_res_pa",          # reservoir pressure, absolute (reservoir mode)
+    "x_pe_ref_m",        # plunger position at the start of the exhaust phase, (4.17)
+    "compressor_on",     # governor state, 0 or 1
+    "valve_phase",       # primary valve phase of the last step: 0 hold, 1 apply, 2 exhaust
+    "sec_valve_phase",   # secondary valve phase of the last step
+)
+N_STATE = len(STATE_NAMES)
+S_PB, S_PSD, S_PRES, S_XPE, S_COMP, S_PHASE, S_PHASE2 = range(N_STATE)
+
+DIAG_NAMES = (
+    "mdot_inlet_kg_s",        # primary inlet mass flow into the chamber, (4.66)
+    "mdot_exhaust_kg_s",      # primary exhaust mass flow, negative out of the chamber
+    "mdot_leak_kg_s",         # leak mass flow, negative out of the chamber
+    "inlet_opening_m",        # x_pv after the lift bound, (4.8)
+    "exhaust_opening_m",      # x_ppe after the lift bound, (4.17)
+    "mdot_sec_inlet_kg_s",
+    "mdot_sec_exhaust_kg_s",
+    "mdot_sec_leak_kg_s",
+    "relay_contact_n",        # F_reacn^p2, (4.15)/(4.20)
+    "mdot_reservoir_kg_s",    # net mass flow into the reservoir
+)
+N_DIAG = len(DIAG_NAMES)
+(D_MIN, D_MEX, D_MLEAK, D_XIN, D_XEX, D_MIN2, D_MEX2, D_MLEAK2, D_FR, D_MRES) = range(N_DIAG)
+
+PHASE_HOLD, PHASE_APPLY, PHASE_EXHAUST = 0, 1, 2
+
+_jit = numba.njit(cache=True, fastmath=False, nogil=True)
+
+
+@_jit
+def nozzle_mass_flow(p_b, p_o, t_o, area, c_d, gamma, r_gas):
+    """Mass flow [kg/s] through an isentropic nozzle into a volume at ``p_b``, (4.66).
+
+    ``p_o`` [Pa] and ``t_o`` [K] are the stagnation pressure and temperature the thesis uses
+    for the current phase (supply for apply, atmosphere for exhaust), ``area`` [m^2] the valve
+    opening A_p of (4.51). Positive into the chamber (P_o > P_b), negative out, by the signum
+    of (4.61). Below the critical pressure ratio (4.63) the flow is choked.
+    """
+    if area <= 0.0 or p_b == p_o:
+        return 0.0
+    ratio = p_b / p_o
+    sign = 1.0 if p_o > p_b else -1.0
+    crit = (2.0 / (gamma + 1.0)) ** (gamma / (gamma - 1.0))
+    if ratio <= crit:
+        psi = (2.0 * gamma / (gamma + 1.0) / (r_gas * t_o)
+               * (2.0 / (gamma + 1.0)) ** (2.0 / (gamma - 1.0)))
+    else:
+        psi = (2.0 * gamma / (gamma - 1.0) / (r_gas * t_o)
+               * abs(ratio ** (2.0 / gamma) - ratio ** ((gamma + 1.0) / gamma)))
+    return sign * area * c_d * p_o * math.sqrt(psi)
+
+
+@_jit
+def pushrod_stroke(p_b, p_atm, a_b, f_kbi, k_b, x_bmax):
+    """Push-rod stroke x_b [m] at chamber pressure ``p_b`` [Pa abs], (4.58), within [0, x_bmax]."""
+    x = ((p_b - p_atm) * a_b - f_kbi) / k_b
+    if x < 0.0:
+        return 0.0
+    if x > x_bmax:
+        return x_bmax
+    return x
+
+
+@_jit
+def chamber_phase(p_b, p_atm, a_b, f_kbi, k_b, x_bmax):
+    """Chamber volume phase of (4.55): 1 below push-out, 2 while stroking, 3 at shoe contact."""
+    if (p_b - p_atm) * a_b < f_kbi:
+        return 1
+    if ((p_b - p_atm) * a_b - f_kbi) / k_b < x_bmax:
+        return 2
+    return 3
+
+
+@_jit
+def chamber_volume(p_b, p_atm, a_b, f_kbi, k_b, x_bmax, v_o1):
+    """Chamber + hose volume V_b [m^3], (4.55) on apply and (4.67) on exhaust.
+
+    With the diaphragm inertia neglected (4.58) the stroke is a function of pressure, so the
+    volume is the same function of pressure on the way up (4.55) and down (4.67).
+    """
+    return v_o1 + a_b * pushrod_stroke(p_b, p_atm, a_b, f_kbi, k_b, x_bmax)
+
+
+@_jit
+def chamber_temperature(p_b, p_o, t_o, gamma):
+    """Chamber temperature T_b [K] by the isentropic relation (4.44) from (p_o, t_o), as in (4.65)."""
+    return t_o * (p_b / p_o) ** ((gamma - 1.0) / gamma)
+
+
+@_jit
+def chamber_capacitance(p_b, p_o, t_o, prm):
+    """dm_b/dP_b [kg/Pa] of the chamber, (4.59) with T_b from (4.44): the right side of (4.65)."""
+    gamma = prm[GAMMA]
+    r_gas = prm[R_GAS]
+    t_b = chamber_temperature(p_b, p_o, t_o, gamma)
+    phase = chamber_phase(p_b, prm[P_ATM], prm[A_B], prm[F_KBI], prm[K_B], prm[X_BMAX])
+    v_b = chamber_volume(p_b, prm[P_ATM], prm[A_B], prm[F_KBI], prm[K_B], prm[X_BMAX], prm[V_O1])
+    cap = v_b / (gamma * r_gas * t_b)
+    if phase == 2:
+        cap += p_b * prm[A_B] * prm[A_B] / (r_gas * t_b * prm[K_B])
+    return cap
+
+
+@_jit
+def chamber_air_mass(p_b, p_o, t_o, prm):
+    """Air mass m_b [kg] in the chamber, (4.52) with T_b from (4.44)."""
+    t_b = chamber_temperature(p_b, p_o, t_o, prm[GAMMA])
+    v_b = chamber_volume(p_b, prm[P_ATM], prm[A_B], prm[F_KBI], prm[K_B], prm[X_BMAX], prm[V_O1])
+    return p_b * v_b / (prm[R_GAS] * t_b)
+
+
+@_jit
+def treadle_valve(p_pd, p_sd, p_ps, f_p, x_p, x_pe_ref, prm):
+    """Openings of the E-7 valve at primary delivery ``p_pd`` [Pa abs] and supply ``p_ps``.
+
+    Returns ``(x_pv, x_ppe, x_sv, x_rpe, f_r)`` [m, m, m, m, N]: the primary inlet opening
+    x_pv = x_pp - x_pt of (4.8) with x_pp from the force balance (4.15), the primary exhaust
+    opening x_ppe of (4.17), the secondary inlet x_sv = x_rp - x_st of (4.27) with x_rp from
+    (4.35), the secondary exhaust x_rpe of (4.37) and the relay contact force F_reacn^p2.
+    Openings are not yet bounded; a negative opening is a closed port.
+
+    The relay piston is pushed by the primary piston once the latter has travelled
+    ``x_contact_gap_m`` further than the relay piston's own pneumatic balance, and the contact
+    force F_reacn^p2 then follows from solving (4.15) and (4.35) together; it is zero when the
+    contact is broken (text after (4.15)) or the secondary circuit is off. The secondary
+    equations are written with gauge pressures (their constants F_3, F_krpie are assumptions).
+    """
+    p_atm = prm[P_ATM]
+    h = (prm[K_SS] * x_p + f_p + prm[F_1] - p_pd * (prm[A_PP] - prm[A_PV])
+         - p_ps * prm[A_PV1] + p_atm * prm[A_PP])
+    x_pp = h / prm[K_2]
+    f_r = 0.0
+    x_sv = -1.0
+    x_rpe = -1.0
+    if prm[SEC_ON] > 0.5:
+        g = ((p_pd - p_atm) * prm[A_RP] - (p_sd - p_atm) * (prm[A_RPP] - prm[A_SV])
+             - (p_ps - p_atm) * prm[A_SV] + prm[F_3])
+        x_rp = g / prm[K_4]
+        if x_pp - prm[X_GAP] > x_rp:
+            x_pp = (h + prm[K_4] * prm[X_GAP] + g) / (prm[K_2] + prm[K_4])
+            x_rp = x_pp - prm[X_GAP]
+            f_r = prm[K_4] * x_rp - g
+        x_sv = x_rp - prm[X_ST]
+        x_rpe = ((p_sd - p_atm) * prm[A_RPP] + prm[F_KRPIE] - (p_pd - p_atm) * prm[A_RP]
+                 - f_r) / prm[K_RP]
+    x_pv = x_pp - prm[X_PT]
+    x_pe = x_pe_ref - x_p
+    x_ppe = (prm[K_SS] * x_pe - f_p + prm[L_1] + (p_pd - p_atm) * prm[A_PP]) / prm[L_2]
+    return x_pv, x_ppe, x_sv, x_rpe, f_r
+
+
+@_jit
+def _bounded(x, x_max):
+    if x <= 0.0:
+        return 0.0
+    if x > x_max:
+        return x_max
+    return x
+
+
+@_jit
+def _chamber_flows(p_b, p_s, x_in, x_ex, r_in, r_ex, leak_area, prm):
+    """Inlet, exhaust and leak flows [kg/s] and the capacitance [kg/Pa] of one chamber."""
+    area_scale = 2.0 * math.pi * prm[LINE_FACTOR] * prm[FLOW_SCALE]
+    lift_in = _bounded(x_in, prm[LIFT_IN])
+    lift_ex = 0.0 if lift_in > 0.0 else _bounded(x_ex, prm[LIFT_EX])
+    c_d = prm[C_D]
+    gamma = prm[GAMMA]
+    r_gas = prm[R_GAS]
+    m_in = nozzle_mass_flow(p_b, p_s, prm[T_O], area_scale * r_in * lift_in, c_d, gamma, r_gas)
+    m_ex = nozzle_mass_flow(p_b, prm[P_ATM], prm[T_ATM], area_scale * r_ex * lift_ex,
+                            c_d, gamma, r_gas)
+    m_leak = nozzle_mass_flow(p_b, prm[P_ATM], prm[T_ATM], leak_area, c_d, gamma, r_gas)
+    if lift_ex > 0.0:
+        cap = chamber_capacitance(p_b, prm[P_ATM], prm[T_ATM], prm)
+    else:
+        cap = chamber_capacitance(p_b, p_s, prm[T_O], prm)
+    return m_in, m_ex, m_leak, lift_in, lift_ex, cap
+
+
+@_jit
+def derivatives(p_b, p_sd, p_res, f_p, x_p, p_supply_in, x_pe_ref, comp_on, prm, diag):
+    """Time derivatives [Pa/s] of (p_b, p_sd, p_res): the governing equation (4.65) per chamber.
+
+    dP_b/dt = f(P_b, A_p) / C(P_b), with f the nozzle flow (4.66) through the bounded openings
+    and C the capacitance (4.59). The reservoir (reservoir mode) is an isothermal ideal-gas
+    tank (4.42): dP_res/dt = R T_res / V_res * (compressor flow - air delivered to chambers).
+    ``diag`` receives the flows and openings (layout :data:`DIAG_NAMES`).
+    """
+    if prm[RES_MODE] > 0.5:
+        p_s = p_res
+    else:
+        p_s = p_supply_in
+    x_pv, x_ppe, x_sv, x_rpe, f_r = treadle_valve(p_b, p_sd, p_s, f_p, x_p, x_pe_ref, prm)
+    m_in, m_ex, m_leak, lift_in, lift_ex, cap = _chamber_flows(
+        p_b, p_s, x_pv, x_ppe, prm[R_PV], prm[R_PP], prm[LEAK_A], prm)
+    dp_b = (m_in + m_ex + m_leak) / cap
+    dp_sd = 0.0
+    m_in2 = 0.0
+    m_ex2 = 0.0
+    m_leak2 = 0.0
+    if prm[SEC_ON] > 0.5:
+        m_in2, m_ex2, m_leak2, _l2, _e2, cap2 = _chamber_flows(
+            p_sd, p_s, x_sv, x_rpe, prm[R_SV], prm[R_RP], prm[LEAK2_A], prm)
+        dp_sd = (m_in2 + m_ex2 + m_leak2) / cap2
+    m_res = -(m_in + m_in2)
+    if prm[COMP_ON] > 0.5 and comp_on > 0.5:
+        m_res += prm[COMP_MDOT]
+    dp_res = 0.0
+    if prm[RES_MODE] > 0.5:
+        dp_res = m_res * prm[R_GAS] * prm[T_RES] / prm[V_RES]
+    diag[D_MIN] = m_in
+    diag[D_MEX] = m_ex
+    diag[D_MLEAK] = m_leak
+    diag[D_XIN] = lift_in
+    diag[D_XEX] = lift_ex
+    diag[D_MIN2] = m_in2
+    diag[D_MEX2] = m_ex2
+    diag[D_MLEAK2] = m_leak2
+    diag[D_FR] = f_r
+    diag[D_MRES] = m_res
+    return dp_b, dp_sd, dp_res
+
+
+@_jit
+def _clamp(x, lo, hi):
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return x
+
+
+@_jit
+def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag):
+    """Advance ``state`` in place by one classical RK4 step of ``dt`` [s] with inputs held.
+
+    Each stage pressure is clamped to [min(P_atm, P), max(P_s, P)] (see module docstring).
+    ``diag`` ends holding the RK4-weighted mean (1, 2, 2, 1)/6 of the stage flows and
+    openings, so that a mass flow times ``dt`` is the mass that crossed that port in the step.
+    Discrete states (x_pe reference, governor, phases) are updated after the step.
+    """
+    p_atm = prm[P_ATM]
+    res = prm[RES_MODE] > 0.5
+    p_b0 = state[S_PB]
+    p_sd0 = state[S_PSD]
+    p_r0 = state[S_PRES]
+    p_s0 = p_r0 if res else p_supply_in
+    hi_b = max(p_s0, p_b0)
+    lo_b = min(p_atm, p_b0)
+    hi_s = max(p_s0, p_sd0)
+    lo_s = min(p_atm, p_sd0)
+    lo_r = min(p_atm, p_r0)
+    hi_r = 1e9
+    x_pe = state[S_XPE]
+    comp = state[S_COMP]
+    acc = np.zeros(N_DIAG)
+    k1b, k1s, k1r = derivatives(p_b0, p_sd0, p_r0, f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
+    acc += diag
+    k2b, k2s, k2r = derivatives(_clamp(p_b0 + 0.5 * dt * k1b, lo_b, hi_b),
+                                _clamp(p_sd0 + 0.5 * dt * k1s, lo_s, hi_s),
+                                _clamp(p_r0 + 0.5 * dt * k1r, lo_r, hi_r),
+                                f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
+    acc += 2.0 * diag
+    k3b, k3s, k3r = derivatives(_clamp(p_b0 + 0.5 * dt * k2b, lo_b, hi_b),
+                                _clamp(p_sd0 + 0.5 * dt * k2s, lo_s, hi_s),
+                                _clamp(p_r0 + 0.5 * dt * k2r, lo_r, hi_r),
+                                f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
+    acc += 2.0 * diag
+    k4b, k4s, k4r = derivatives(_clamp(p_b0 + dt * k3b, lo_b, hi_b),
+                                _clamp(p_sd0 + dt * k3s, lo_s, hi_s),
+                                _clamp(p_r0 + dt * k3r, lo_r, hi_r),
+                                f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
+    acc += diag
+    for i in range(N_DIAG):
+        diag[i] = acc[i] / 6.0
+    p_b = _clamp(p_b0 + dt / 6.0 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b), lo_b, hi_b)
+    p_sd = _clamp(p_sd0 + dt / 6.0 * (k1s + 2.0 * k2s + 2.0 * k3s + k4s),
+                  lo_s, hi_s)
+    p_r = _clamp(p_r0 + dt / 6.0 * (k1r + 2.0 * k2r + 2.0 * k3r + k4r), lo_r, hi_r)
+    state[S_PB] = p_b
+    state[S_PSD] = p_sd
+    state[S_PRES] = p_r
+    # discrete states, from the end-of-step pressures
+    p_s = p_r if res else p_supply_in
+    x_pv, x_ppe, x_sv, x_rpe, _f_r = treadle_valve(p_b, p_sd, p_s, f_p, x_p, x_pe, prm)
+    phase = _phase(x_pv, x_ppe)
+    if phase != PHASE_EXHAUST:
+        state[S_XPE] = x_p
+    state[S_PHASE] = phase
+    state[S_PHASE2] = _phase(x_sv, x_rpe) if prm[SEC_ON] > 0.5 else PHASE_HOLD
+    if res and prm[COMP_ON] > 0.5:
+        if p_r <= prm[GOV_IN]:
+            state[S_COMP] = 1.0
+        elif p_r >= prm[GOV_OUT]:
+            state[S_COMP] = 0.0
+
+
+#: Opening [m] below which a port counts as seated when the phase is named. The force balance
+#: closes the valve exponentially, never exactly; 1 um of lift passes < 1e-5 of full flow.
+PHASE_OPENING_TOLERANCE_M = 1e-6
+
+
+@_jit
+def _phase(x_in, x_ex):
+    """Valve phase from the inlet and exhaust openings [m], (4.5)-(4.7)."""
+    if x_in > PHASE_OPENING_TOLERANCE_M:
+        return PHASE_APPLY
+    if x_ex > PHASE_OPENING_TOLERANCE_M:
+        return PHASE_EXHAUST
+    return PHASE_HOLD
+
+
+@_jit
+def advance(state, f_p, x_p, p_supply_in, t_span, dt, prm, diag, mass_in):
+    """Advance ``state`` by ``t_span`` [s] in RK4 steps of ``dt`` with inputs held.
+
+    Whole steps of ``dt`` are taken, then one shorter step for the remainder (skipped when the
+    remainder is below 1e-9 * dt), so the model lands exactly on the requested time. Returns the
+    number of steps. ``mass_in`` [kg] accumulates (primary inlet, primary exhaust, primary
+    leak, secondary inlet, secondary exhaust, secondary leak) mass for mass-balance checks.
+    """
+    n_full = int(math.floor(t_span / dt + 1e-9))
+    rem = t_span - n_full * dt
+    steps = 0
+    for _ in range(n_full):
+        rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag)
+        _accumulate(mass_in, diag, dt)
+        steps += 1
+    if rem > 1e-9 * dt:
+        rk4_step(state, f_p, x_p, p_supply_in, rem, prm, diag)
+        _accumulate(mass_in, diag, rem)
+        steps += 1
+    return steps
+
+
+@_jit
+def _accumulate(mass_in, diag, dt):
+    mass_in[0] += diag[D_MIN] * dt
+    mass_in[1] += diag[D_MEX] * dt
+    mass_in[2] += diag[D_MLEAK] * dt
+    mass_in[3] += diag[D_MIN2] * dt
+    mass_in[4] += diag[D_MEX2] * dt
+    mass_in[5] += diag[D_MLEAK2] * dt
+
+
+@_jit
+def simulate_series(state, t_s, f_p_n, x_p_m, p_supply_pa, dt, prm, out_p_b, out_p_sd,
+                    out_p_res, out_phase, out_phase2, out_mdot):
+    """Run the model over sampled inputs (zero-order hold between samples).
+
+    Row i of the outputs is the model state at ``t_s[i]`` after the inputs of rows < i were
+    held over their intervals; row 0 is the initial state. Used by the simulator and the
+    benchmark so that a whole scenario runs in compiled code.
+    """
+    diag = np.zeros(N_DIAG)
+    mass = np.zeros(6)
+    n = t_s.shape[0]
+    for i in range(n):
+        if i > 0:
+            advance(state, f_p_n[i - 1], x_p_m[i - 1], p_supply_pa[i - 1], t_s[i] - t_s[i - 1],
+                    dt, prm, diag, mass)
+        out_p_b[i] = state[S_PB]
+        out_p_sd[i] = state[S_PSD]
+        out_p_res[i] = state[S_PRES]
+        out_phase[i] = state[S_PHASE]
+        out_phase2[i] = state[S_PHASE2]
+        out_mdot[i] = diag[D_MIN] + diag[D_MEX] + diag[D_MLEAK]
