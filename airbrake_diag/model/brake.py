@@ -44,6 +44,23 @@ class ModelState:
     secondary_valve_phase: ValvePhase
 
 
+@dataclass(frozen=True)
+class SeriesResult:
+    """Model outputs over a sampled run; one row per input sample. Pressures [Pa abs]."""
+
+    t_s: np.ndarray
+    chamber_pa: np.ndarray
+    secondary_chamber_pa: np.ndarray
+    supply_pa: np.ndarray
+    pushrod_m: np.ndarray
+    valve_phase: np.ndarray
+    chamber_phase: np.ndarray
+    secondary_valve_phase: np.ndarray
+    mass_flow_kg_s: np.ndarray
+    inlet_opening_m: np.ndarray
+    exhaust_opening_m: np.ndarray
+
+
 class BrakeModel:
     """One treadle valve feeding a primary (and optionally a secondary) brake chamber.
 
@@ -209,6 +226,32 @@ class BrakeModel:
         else:
             p_o, t_o = self.supply_pa, self.params.flow.t_o_k
         return float(kernel.chamber_air_mass(self.chamber_pa, p_o, t_o, self._prm))
+
+    def run_series(self, t_s: np.ndarray, pedal_force_n: np.ndarray, plunger_m: np.ndarray,
+                   supply_pa: np.ndarray) -> SeriesResult:
+        """Run over sampled inputs (held between samples) from the model's current state.
+
+        Row i of the result is the model at ``t_s[i]`` after the inputs of row i-1 were held
+        over [t_s[i-1], t_s[i]]; ``t_s[0]`` must equal the model's time. After the call the
+        model stands at ``t_s[-1]`` with the last row's inputs set. The loop runs in compiled
+        code (:func:`kernel.simulate_series`): the same steps as repeated :meth:`advance_to`.
+        """
+        t = np.ascontiguousarray(t_s, dtype=np.float64)
+        if len(t) == 0:
+            raise ValueError("empty input series")
+        if abs(t[0] - self.t_s) > 1e-12:
+            raise ValueError(f"series starts at {t[0]} s, model is at {self.t_s} s")
+        f = np.ascontiguousarray(pedal_force_n, dtype=np.float64)
+        x = np.ascontiguousarray(plunger_m, dtype=np.float64)
+        ps = np.ascontiguousarray(supply_pa, dtype=np.float64)
+        self.set_inputs(f[0], x[0], ps[0])
+        out = np.empty((len(t), len(kernel.SERIES_COLUMNS)))
+        self.steps += kernel.simulate_series(self._state, t, f, x, ps, self._dt, self._prm,
+                                             self._diag, self.port_mass_kg, out)
+        self.t_s = float(t[-1])
+        self.set_inputs(f[-1], x[-1], ps[-1])
+        return SeriesResult(t_s=t.copy(), **{name: out[:, k].copy()
+                                            for k, name in enumerate(kernel.SERIES_COLUMNS)})
 
     def snapshot(self) -> ModelState:
         return ModelState(

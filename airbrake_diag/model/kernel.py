@@ -412,25 +412,42 @@ def _accumulate(mass_in, diag, dt):
     mass_in[5] += diag[D_MLEAK2] * dt
 
 
+#: Columns of the array :func:`simulate_series` fills, one row per input sample.
+SERIES_COLUMNS = (
+    "chamber_pa", "secondary_chamber_pa", "supply_pa", "pushrod_m", "valve_phase",
+    "chamber_phase", "secondary_valve_phase", "mass_flow_kg_s", "inlet_opening_m",
+    "exhaust_opening_m",
+)
+(C_PB, C_PSD, C_PS, C_XB, C_PHASE, C_CPHASE, C_PHASE2, C_MDOT, C_XIN, C_XEX) = range(
+    len(SERIES_COLUMNS))
+
+
 @_jit
-def simulate_series(state, t_s, f_p_n, x_p_m, p_supply_pa, dt, prm, out_p_b, out_p_sd,
-                    out_p_res, out_phase, out_phase2, out_mdot):
+def simulate_series(state, t_s, f_p_n, x_p_m, p_supply_pa, dt, prm, diag, mass, out):
     """Run the model over sampled inputs (zero-order hold between samples).
 
-    Row i of the outputs is the model state at ``t_s[i]`` after the inputs of rows < i were
-    held over their intervals; row 0 is the initial state. Used by the simulator and the
-    benchmark so that a whole scenario runs in compiled code.
+    Row i of ``out`` (columns :data:`SERIES_COLUMNS`) is the model at ``t_s[i]`` after the
+    inputs of row i-1 were held over [t_s[i-1], t_s[i]]; row 0 is the state at ``t_s[0]``.
+    Lets a whole scenario run in compiled code. Returns the number of RK4 steps.
     """
-    diag = np.zeros(N_DIAG)
-    mass = np.zeros(6)
     n = t_s.shape[0]
+    steps = 0
+    res = prm[RES_MODE] > 0.5
     for i in range(n):
         if i > 0:
-            advance(state, f_p_n[i - 1], x_p_m[i - 1], p_supply_pa[i - 1], t_s[i] - t_s[i - 1],
-                    dt, prm, diag, mass)
-        out_p_b[i] = state[S_PB]
-        out_p_sd[i] = state[S_PSD]
-        out_p_res[i] = state[S_PRES]
-        out_phase[i] = state[S_PHASE]
-        out_phase2[i] = state[S_PHASE2]
-        out_mdot[i] = diag[D_MIN] + diag[D_MEX] + diag[D_MLEAK]
+            steps += advance(state, f_p_n[i - 1], x_p_m[i - 1], p_supply_pa[i - 1],
+                             t_s[i] - t_s[i - 1], dt, prm, diag, mass)
+        p_b = state[S_PB]
+        out[i, C_PB] = p_b
+        out[i, C_PSD] = state[S_PSD]
+        out[i, C_PS] = state[S_PRES] if res else p_supply_pa[i]
+        out[i, C_XB] = pushrod_stroke(p_b, prm[P_ATM], prm[A_B], prm[F_KBI], prm[K_B],
+                                      prm[X_BMAX])
+        out[i, C_PHASE] = state[S_PHASE]
+        out[i, C_CPHASE] = chamber_phase(p_b, prm[P_ATM], prm[A_B], prm[F_KBI], prm[K_B],
+                                         prm[X_BMAX])
+        out[i, C_PHASE2] = state[S_PHASE2]
+        out[i, C_MDOT] = diag[D_MIN] + diag[D_MEX] + diag[D_MLEAK]
+        out[i, C_XIN] = diag[D_XIN]
+        out[i, C_XEX] = diag[D_XEX]
+    return steps

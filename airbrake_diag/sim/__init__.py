@@ -1,0 +1,1 @@
+"""The simulator: scenarios, fault injection and sensor models around the thesis model."""
