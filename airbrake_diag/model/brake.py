@@ -154,7 +154,7 @@ class BrakeModel:
         if self.params.secondary.enabled:
             self._state[kernel.S_PHASE2] = kernel._phase(x_sv, x_rpe)
         # flows at the current state, so that mass_flow_kg_s is meaningful before a step
-        kernel.derivatives(self._state[kernel.S_PB], self._state[kernel.S_PSD],
+        kernel.mass_flows(self._state[kernel.S_PB], self._state[kernel.S_PSD],
                            self._state[kernel.S_PRES], self._f_p, self._x_p, self._p_supply,
                            self._state[kernel.S_XPE], self._state[kernel.S_COMP], self._prm,
                            self._diag)

@@ -22,7 +22,10 @@ Modelling choices the thesis leaves open (also listed in ``docs/model.md``):
   and the curtain areas of (4.51) are scaled by an effective line flow-area factor.
 * The chamber temperature follows the isentropic relation (4.44) from the stagnation state of
   the current phase, exactly as (4.65) does: supply (P_s, T_o) while the inlet is open or the
-  valve holds, atmosphere (P_atm, T_atm) while it exhausts.
+  valve holds, atmosphere (P_atm, T_atm) while it exhausts. The reference is fixed over a step,
+  from the valve phase at the start of the step.
+* (4.65) is integrated in its conservative form dm_b/dt = f(P_b, A_p), with the chamber air
+  mass as the RK4 variable and P_b recovered from it at every stage (see :func:`rk4_step`).
 * Every RK4 stage is clamped to the physically reachable interval: a chamber is never below
   atmosphere nor above the higher of supply and its own pressure. The flow function has an
   infinite slope at P_b = P_o (the square root in (4.66)), so unclamped stages overshoot.
@@ -227,8 +230,56 @@ def _bounded(x, x_max):
 
 
 @_jit
+def chamber_pressure_from_mass(m_b, p_o, t_o, prm):
+    """Chamber pressure P_b [Pa abs] holding air mass ``m_b`` [kg]: (4.52) inverted.
+
+    With T_b = T_o (P_b/P_o)^((gamma-1)/gamma) (4.44), m_b = P_b^(1/gamma) P_o^((gamma-1)/gamma)
+    V_b(P_b) / (R T_o). In volume phases 1 and 3 of (4.55) V_b is constant and the inverse is
+    closed form; in phase 2, V_b = V_o1 + A_b^2 (P_b - P_t) / K_b by (4.58), and a safeguarded
+    Newton iteration solves it to 1e-12 relative. m_b is strictly increasing in P_b, so the
+    inverse is unique.
+    """
+    gamma = prm[GAMMA]
+    inv_g = 1.0 / gamma
+    c = m_b * prm[R_GAS] * t_o / p_o ** ((gamma - 1.0) / gamma)  # = P^(1/g) V(P)
+    if c <= 0.0:
+        return 0.0
+    a_b = prm[A_B]
+    v_o1 = prm[V_O1]
+    p_t = prm[P_ATM] + prm[F_KBI] / a_b
+    p_c = p_t + prm[K_B] * prm[X_BMAX] / a_b
+    v_o2 = v_o1 + a_b * prm[X_BMAX]
+    g_t = p_t ** inv_g * v_o1
+    g_c = p_c ** inv_g * v_o2
+    if c <= g_t:
+        return (c / v_o1) ** gamma
+    if c >= g_c:
+        return (c / v_o2) ** gamma
+    slope = a_b * a_b / prm[K_B]
+    lo = p_t
+    hi = p_c
+    p = p_t + (p_c - p_t) * (c - g_t) / (g_c - g_t)
+    for _ in range(50):
+        pw = p ** inv_g
+        v = v_o1 + slope * (p - p_t)
+        h = pw * v - c
+        if h > 0.0:
+            hi = p
+        else:
+            lo = p
+        step = h / (pw * v * inv_g / p + pw * slope)
+        p_new = p - step
+        if p_new <= lo or p_new >= hi:
+            p_new = 0.5 * (lo + hi)
+        if abs(p_new - p) <= 1e-12 * p:
+            return p_new
+        p = p_new
+    return p
+
+
+@_jit
 def _chamber_flows(p_b, p_s, x_in, x_ex, r_in, r_ex, leak_area, prm):
-    """Inlet, exhaust and leak flows [kg/s] and the capacitance [kg/Pa] of one chamber."""
+    """Inlet, exhaust and leak mass flows [kg/s] of one chamber and the bounded lifts [m]."""
     area_scale = 2.0 * math.pi * prm[LINE_FACTOR] * prm[FLOW_SCALE]
     lift_in = _bounded(x_in, prm[LIFT_IN])
     lift_ex = 0.0 if lift_in > 0.0 else _bounded(x_ex, prm[LIFT_EX])
@@ -239,44 +290,34 @@ def _chamber_flows(p_b, p_s, x_in, x_ex, r_in, r_ex, leak_area, prm):
     m_ex = nozzle_mass_flow(p_b, prm[P_ATM], prm[T_ATM], area_scale * r_ex * lift_ex,
                             c_d, gamma, r_gas)
     m_leak = nozzle_mass_flow(p_b, prm[P_ATM], prm[T_ATM], leak_area, c_d, gamma, r_gas)
-    if lift_ex > 0.0:
-        cap = chamber_capacitance(p_b, prm[P_ATM], prm[T_ATM], prm)
-    else:
-        cap = chamber_capacitance(p_b, p_s, prm[T_O], prm)
-    return m_in, m_ex, m_leak, lift_in, lift_ex, cap
+    return m_in, m_ex, m_leak, lift_in, lift_ex
 
 
 @_jit
-def derivatives(p_b, p_sd, p_res, f_p, x_p, p_supply_in, x_pe_ref, comp_on, prm, diag):
-    """Time derivatives [Pa/s] of (p_b, p_sd, p_res): the governing equation (4.65) per chamber.
+def mass_flows(p_b, p_sd, p_res, f_p, x_p, p_supply_in, x_pe_ref, comp_on, prm, diag):
+    """Net mass flows [kg/s] into (primary chamber, secondary chamber, reservoir).
 
-    dP_b/dt = f(P_b, A_p) / C(P_b), with f the nozzle flow (4.66) through the bounded openings
-    and C the capacitance (4.59). The reservoir (reservoir mode) is an isothermal ideal-gas
-    tank (4.42): dP_res/dt = R T_res / V_res * (compressor flow - air delivered to chambers).
-    ``diag`` receives the flows and openings (layout :data:`DIAG_NAMES`).
+    Each chamber's flow is f(P_b, A_p) of (4.66), the left side of (4.65), through the bounded
+    openings of (4.51): inlet from supply, exhaust and leak to atmosphere. The reservoir
+    (reservoir mode) gives what the inlets take and receives the compressor's flow while the
+    governor has it on. ``diag`` receives the flows and openings (layout :data:`DIAG_NAMES`).
     """
     if prm[RES_MODE] > 0.5:
         p_s = p_res
     else:
         p_s = p_supply_in
     x_pv, x_ppe, x_sv, x_rpe, f_r = treadle_valve(p_b, p_sd, p_s, f_p, x_p, x_pe_ref, prm)
-    m_in, m_ex, m_leak, lift_in, lift_ex, cap = _chamber_flows(
+    m_in, m_ex, m_leak, lift_in, lift_ex = _chamber_flows(
         p_b, p_s, x_pv, x_ppe, prm[R_PV], prm[R_PP], prm[LEAK_A], prm)
-    dp_b = (m_in + m_ex + m_leak) / cap
-    dp_sd = 0.0
     m_in2 = 0.0
     m_ex2 = 0.0
     m_leak2 = 0.0
     if prm[SEC_ON] > 0.5:
-        m_in2, m_ex2, m_leak2, _l2, _e2, cap2 = _chamber_flows(
+        m_in2, m_ex2, m_leak2, _l2, _e2 = _chamber_flows(
             p_sd, p_s, x_sv, x_rpe, prm[R_SV], prm[R_RP], prm[LEAK2_A], prm)
-        dp_sd = (m_in2 + m_ex2 + m_leak2) / cap2
     m_res = -(m_in + m_in2)
     if prm[COMP_ON] > 0.5 and comp_on > 0.5:
         m_res += prm[COMP_MDOT]
-    dp_res = 0.0
-    if prm[RES_MODE] > 0.5:
-        dp_res = m_res * prm[R_GAS] * prm[T_RES] / prm[V_RES]
     diag[D_MIN] = m_in
     diag[D_MEX] = m_ex
     diag[D_MLEAK] = m_leak
@@ -287,7 +328,7 @@ def derivatives(p_b, p_sd, p_res, f_p, x_p, p_supply_in, x_pe_ref, comp_on, prm,
     diag[D_MLEAK2] = m_leak2
     diag[D_FR] = f_r
     diag[D_MRES] = m_res
-    return dp_b, dp_sd, dp_res
+    return m_in + m_ex + m_leak, m_in2 + m_ex2 + m_leak2, m_res
 
 
 @_jit
@@ -300,52 +341,92 @@ def _clamp(x, lo, hi):
 
 
 @_jit
+def _thermo_reference(exhausting, p_s, prm):
+    """Stagnation state (P_o, T_o) of (4.65) for the phase: atmosphere while exhausting."""
+    if exhausting:
+        return prm[P_ATM], prm[T_ATM]
+    return p_s, prm[T_O]
+
+
+@_jit
 def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag):
     """Advance ``state`` in place by one classical RK4 step of ``dt`` [s] with inputs held.
 
-    Each stage pressure is clamped to [min(P_atm, P), max(P_s, P)] (see module docstring).
-    ``diag`` ends holding the RK4-weighted mean (1, 2, 2, 1)/6 of the stage flows and
-    openings, so that a mass flow times ``dt`` is the mass that crossed that port in the step.
-    Discrete states (x_pe reference, governor, phases) are updated after the step.
+    (4.65) is integrated in its conservative form dm_b/dt = f(P_b, A_p): the chamber air mass
+    m_b is the RK4 variable and each stage recovers P_b from it (4.52)/(4.55)/(4.44). The two
+    forms are the same equation wherever (4.65) is differentiable, but the pressure form's
+    capacitance (4.59) jumps 157x at push-out and at shoe contact, and an RK4 step straddling
+    such a jump in pressure form creates or destroys up to ~4 % of the chamber's air (measured
+    on a 30 psig application at dt = 1e-4 s). In mass form the right-hand side is continuous
+    and the mass that crosses the ports is exactly the mass the chamber gains.
+
+    The stagnation reference of T_b (supply, or atmosphere when exhausting) is fixed over a
+    step, from the valve phase at its start. Stage pressures are clamped to
+    [min(P_atm, P), max(P_s, P)] (module docstring). ``diag`` ends holding the RK4-weighted
+    mean (1, 2, 2, 1)/6 of the stage flows and openings, so that a mass flow times ``dt`` is
+    the mass that crossed that port in the step. Discrete states (x_pe reference, governor,
+    phases) are updated after the step.
     """
     p_atm = prm[P_ATM]
     res = prm[RES_MODE] > 0.5
+    sec = prm[SEC_ON] > 0.5
     p_b0 = state[S_PB]
     p_sd0 = state[S_PSD]
     p_r0 = state[S_PRES]
     p_s0 = p_r0 if res else p_supply_in
-    hi_b = max(p_s0, p_b0)
-    lo_b = min(p_atm, p_b0)
-    hi_s = max(p_s0, p_sd0)
-    lo_s = min(p_atm, p_sd0)
-    lo_r = min(p_atm, p_r0)
-    hi_r = 1e9
     x_pe = state[S_XPE]
     comp = state[S_COMP]
+    x_pv, x_ppe, x_sv, x_rpe, _f_r = treadle_valve(p_b0, p_sd0, p_s0, f_p, x_p, x_pe, prm)
+    po_b, to_b = _thermo_reference(x_pv <= 0.0 and x_ppe > 0.0, p_s0, prm)
+    po_s, to_s = _thermo_reference(x_sv <= 0.0 and x_rpe > 0.0, p_s0, prm)
+    m_b0 = chamber_air_mass(p_b0, po_b, to_b, prm)
+    m_s0 = chamber_air_mass(p_sd0, po_s, to_s, prm)
+    lo_b = chamber_air_mass(min(p_atm, p_b0), po_b, to_b, prm)
+    hi_b = chamber_air_mass(max(p_s0, p_b0), po_b, to_b, prm)
+    lo_s = chamber_air_mass(min(p_atm, p_sd0), po_s, to_s, prm)
+    hi_s = chamber_air_mass(max(p_s0, p_sd0), po_s, to_s, prm)
+    # reservoir: isothermal ideal gas, P_res = m_res R T_res / V_res, so integrate P_res
+    kr = prm[R_GAS] * prm[T_RES] / prm[V_RES] if res else 0.0
+    lo_r = min(p_atm, p_r0)
     acc = np.zeros(N_DIAG)
-    k1b, k1s, k1r = derivatives(p_b0, p_sd0, p_r0, f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
-    acc += diag
-    k2b, k2s, k2r = derivatives(_clamp(p_b0 + 0.5 * dt * k1b, lo_b, hi_b),
-                                _clamp(p_sd0 + 0.5 * dt * k1s, lo_s, hi_s),
-                                _clamp(p_r0 + 0.5 * dt * k1r, lo_r, hi_r),
-                                f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
-    acc += 2.0 * diag
-    k3b, k3s, k3r = derivatives(_clamp(p_b0 + 0.5 * dt * k2b, lo_b, hi_b),
-                                _clamp(p_sd0 + 0.5 * dt * k2s, lo_s, hi_s),
-                                _clamp(p_r0 + 0.5 * dt * k2r, lo_r, hi_r),
-                                f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
-    acc += 2.0 * diag
-    k4b, k4s, k4r = derivatives(_clamp(p_b0 + dt * k3b, lo_b, hi_b),
-                                _clamp(p_sd0 + dt * k3s, lo_s, hi_s),
-                                _clamp(p_r0 + dt * k3r, lo_r, hi_r),
-                                f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
-    acc += diag
+    mb = m_b0
+    ms = m_s0
+    pr = p_r0
+    sb = 0.0
+    ss = 0.0
+    sr = 0.0
+    kb = 0.0
+    ks = 0.0
+    kres = 0.0
+    for stage in range(4):
+        if stage == 0:
+            mb, ms, pr, w, h = m_b0, m_s0, p_r0, 1.0, 0.0
+        else:
+            h = 0.5 * dt if stage < 3 else dt
+            w = 2.0 if stage < 3 else 1.0
+            mb = _clamp(m_b0 + h * kb, lo_b, hi_b)
+            ms = _clamp(m_s0 + h * ks, lo_s, hi_s)
+            pr = max(p_r0 + h * kr * kres, lo_r)
+        p_b = chamber_pressure_from_mass(mb, po_b, to_b, prm)
+        p_sd = chamber_pressure_from_mass(ms, po_s, to_s, prm) if sec else p_sd0
+        kb, ks, kres = mass_flows(p_b, p_sd, pr, f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
+        sb += w * kb
+        ss += w * ks
+        sr += w * kres
+        acc += w * diag
     for i in range(N_DIAG):
         diag[i] = acc[i] / 6.0
-    p_b = _clamp(p_b0 + dt / 6.0 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b), lo_b, hi_b)
-    p_sd = _clamp(p_sd0 + dt / 6.0 * (k1s + 2.0 * k2s + 2.0 * k3s + k4s),
-                  lo_s, hi_s)
-    p_r = _clamp(p_r0 + dt / 6.0 * (k1r + 2.0 * k2r + 2.0 * k3r + k4r), lo_r, hi_r)
+    # the pressure clamps only remove the round-off of the mass -> pressure inversion
+    m_b = _clamp(m_b0 + dt / 6.0 * sb, lo_b, hi_b)
+    p_b = _clamp(chamber_pressure_from_mass(m_b, po_b, to_b, prm),
+                 min(p_atm, p_b0), max(p_s0, p_b0))
+    if sec:
+        p_sd = _clamp(chamber_pressure_from_mass(_clamp(m_s0 + dt / 6.0 * ss, lo_s, hi_s),
+                                                 po_s, to_s, prm),
+                      min(p_atm, p_sd0), max(p_s0, p_sd0))
+    else:
+        p_sd = p_sd0
+    p_r = max(p_r0 + dt / 6.0 * kr * sr, lo_r)
     state[S_PB] = p_b
     state[S_PSD] = p_sd
     state[S_PRES] = p_r
@@ -356,7 +437,7 @@ def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag):
     if phase != PHASE_EXHAUST:
         state[S_XPE] = x_p
     state[S_PHASE] = phase
-    state[S_PHASE2] = _phase(x_sv, x_rpe) if prm[SEC_ON] > 0.5 else PHASE_HOLD
+    state[S_PHASE2] = _phase(x_sv, x_rpe) if sec else PHASE_HOLD
     if res and prm[COMP_ON] > 0.5:
         if p_r <= prm[GOV_IN]:
             state[S_COMP] = 1.0
