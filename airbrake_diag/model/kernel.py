@@ -55,8 +55,12 @@ PARAM_NAMES = (
     "compressor_mass_flow_kg_s", "governor_cut_in_pa", "governor_cut_out_pa",
     # faults
     "leak_area_m2", "flow_area_scale", "secondary_leak_area_m2",
+    # derived (filled by ModelParams.kernel_vector from the values above)
+    "critical_ratio", "choked_factor", "pushout_pa", "contact_pa", "mu_pushout", "mu_contact",
 )
-_P = {name: i for i, name in enumerate(PARAM_NAMES)}
+#: Slots that :func:`fill_derived` computes from the others.
+DERIVED_NAMES = ("critical_ratio", "choked_factor", "pushout_pa", "contact_pa", "mu_pushout",
+                 "mu_contact")
 N_PARAMS = len(PARAM_NAMES)
 
 (A_PV, A_PV1, A_PP, K_SS, F_1, K_2, L_1, L_2, X_PT, R_PV, R_PP, LIFT_IN, LIFT_EX,
@@ -64,7 +68,8 @@ N_PARAMS = len(PARAM_NAMES)
  C_D, GAMMA, R_GAS, T_O, T_ATM, P_ATM, LINE_FACTOR,
  SEC_ON, A_RP, A_RPP, A_SV, K_RP, K_4, F_3, F_KRPIE, X_ST, X_GAP, R_SV, R_RP,
  RES_MODE, V_RES, T_RES, COMP_ON, COMP_MDOT, GOV_IN, GOV_OUT,
- LEAK_A, FLOW_SCALE, LEAK2_A) = range(N_PARAMS)
+ LEAK_A, FLOW_SCALE, LEAK2_A,
+ CRIT, CHOKED, P_T, P_C, MU_T, MU_C) = range(N_PARAMS)
 
 STATE_NAMES = (
     "p_b_pa",            # primary chamber pressure, absolute
@@ -107,17 +112,41 @@ def nozzle_mass_flow(p_b, p_o, t_o, area, c_d, gamma, r_gas):
     opening A_p of (4.51). Positive into the chamber (P_o > P_b), negative out, by the signum
     of (4.61). Below the critical pressure ratio (4.63) the flow is choked.
     """
+    crit, choked = _nozzle_constants(gamma)
+    return _nozzle(p_b, p_o, t_o, area, c_d, gamma, r_gas, crit, choked)
+
+
+def fill_derived(prm):
+    """Fill the derived slots of a parameter vector in place (constants of the hot path)."""
+    prm[CRIT], prm[CHOKED] = _nozzle_constants(prm[GAMMA])
+    prm[P_T] = prm[P_ATM] + prm[F_KBI] / prm[A_B]
+    prm[P_C] = prm[P_T] + prm[K_B] * prm[X_BMAX] / prm[A_B]
+    prm[MU_T] = prm[P_T] ** (1.0 / prm[GAMMA]) * prm[V_O1]
+    prm[MU_C] = prm[P_C] ** (1.0 / prm[GAMMA]) * (prm[V_O1] + prm[A_B] * prm[X_BMAX])
+    return prm
+
+
+@_jit
+def _nozzle_constants(gamma):
+    """Critical pressure ratio (4.63) and the choked-flow factor of (4.66) for ``gamma``."""
+    crit = (2.0 / (gamma + 1.0)) ** (gamma / (gamma - 1.0))
+    choked = 2.0 * gamma / (gamma + 1.0) * (2.0 / (gamma + 1.0)) ** (2.0 / (gamma - 1.0))
+    return crit, choked
+
+
+@_jit
+def _nozzle(p_b, p_o, t_o, area, c_d, gamma, r_gas, crit, choked):
+    """(4.66) with the gamma constants precomputed (the integrator's hot path)."""
     if area <= 0.0 or p_b == p_o:
         return 0.0
     ratio = p_b / p_o
     sign = 1.0 if p_o > p_b else -1.0
-    crit = (2.0 / (gamma + 1.0)) ** (gamma / (gamma - 1.0))
     if ratio <= crit:
-        psi = (2.0 * gamma / (gamma + 1.0) / (r_gas * t_o)
-               * (2.0 / (gamma + 1.0)) ** (2.0 / (gamma - 1.0)))
+        psi = choked / (r_gas * t_o)
     else:
-        psi = (2.0 * gamma / (gamma - 1.0) / (r_gas * t_o)
-               * abs(ratio ** (2.0 / gamma) - ratio ** ((gamma + 1.0) / gamma)))
+        # (P_b/P_o)^(2/g) - (P_b/P_o)^((g+1)/g) with a single power
+        r1 = ratio ** (1.0 / gamma)
+        psi = 2.0 * gamma / (gamma - 1.0) / (r_gas * t_o) * abs(r1 * r1 - ratio * r1)
     return sign * area * c_d * p_o * math.sqrt(psi)
 
 
@@ -240,25 +269,38 @@ def chamber_pressure_from_mass(m_b, p_o, t_o, prm):
     inverse is unique.
     """
     gamma = prm[GAMMA]
-    inv_g = 1.0 / gamma
-    c = m_b * prm[R_GAS] * t_o / p_o ** ((gamma - 1.0) / gamma)  # = P^(1/g) V(P)
+    return _pressure_from_scaled_mass(m_b * prm[R_GAS] * t_o / p_o ** ((gamma - 1.0) / gamma),
+                                      prm)
+
+
+@_jit
+def _scaled_mass(p_b, prm):
+    """mu = P_b^(1/gamma) V_b(P_b) [Pa^(1/gamma) m^3]: the chamber mass of (4.52) times
+    R T_o / P_o^((gamma-1)/gamma), a constant over a step. The integrator's variable."""
+    v_b = chamber_volume(p_b, prm[P_ATM], prm[A_B], prm[F_KBI], prm[K_B], prm[X_BMAX], prm[V_O1])
+    return p_b ** (1.0 / prm[GAMMA]) * v_b
+
+
+@_jit
+def _pressure_from_scaled_mass(c, prm):
+    """Inverse of :func:`_scaled_mass`: P_b [Pa abs] with P_b^(1/gamma) V_b(P_b) = ``c``."""
     if c <= 0.0:
         return 0.0
+    gamma = prm[GAMMA]
+    inv_g = 1.0 / gamma
     a_b = prm[A_B]
     v_o1 = prm[V_O1]
-    p_t = prm[P_ATM] + prm[F_KBI] / a_b
-    p_c = p_t + prm[K_B] * prm[X_BMAX] / a_b
-    v_o2 = v_o1 + a_b * prm[X_BMAX]
-    g_t = p_t ** inv_g * v_o1
-    g_c = p_c ** inv_g * v_o2
-    if c <= g_t:
+    p_t = prm[P_T]
+    p_c = prm[P_C]
+    if c <= prm[MU_T]:
         return (c / v_o1) ** gamma
-    if c >= g_c:
+    v_o2 = v_o1 + a_b * prm[X_BMAX]
+    if c >= prm[MU_C]:
         return (c / v_o2) ** gamma
     slope = a_b * a_b / prm[K_B]
     lo = p_t
     hi = p_c
-    p = p_t + (p_c - p_t) * (c - g_t) / (g_c - g_t)
+    p = p_t + (p_c - p_t) * (c - prm[MU_T]) / (prm[MU_C] - prm[MU_T])
     for _ in range(50):
         pw = p ** inv_g
         v = v_o1 + slope * (p - p_t)
@@ -267,8 +309,7 @@ def chamber_pressure_from_mass(m_b, p_o, t_o, prm):
             hi = p
         else:
             lo = p
-        step = h / (pw * v * inv_g / p + pw * slope)
-        p_new = p - step
+        p_new = p - h / (pw * v * inv_g / p + pw * slope)
         if p_new <= lo or p_new >= hi:
             p_new = 0.5 * (lo + hi)
         if abs(p_new - p) <= 1e-12 * p:
@@ -286,10 +327,13 @@ def _chamber_flows(p_b, p_s, x_in, x_ex, r_in, r_ex, leak_area, prm):
     c_d = prm[C_D]
     gamma = prm[GAMMA]
     r_gas = prm[R_GAS]
-    m_in = nozzle_mass_flow(p_b, p_s, prm[T_O], area_scale * r_in * lift_in, c_d, gamma, r_gas)
-    m_ex = nozzle_mass_flow(p_b, prm[P_ATM], prm[T_ATM], area_scale * r_ex * lift_ex,
-                            c_d, gamma, r_gas)
-    m_leak = nozzle_mass_flow(p_b, prm[P_ATM], prm[T_ATM], leak_area, c_d, gamma, r_gas)
+    crit = prm[CRIT]
+    choked = prm[CHOKED]
+    m_in = _nozzle(p_b, p_s, prm[T_O], area_scale * r_in * lift_in, c_d, gamma, r_gas,
+                   crit, choked)
+    m_ex = _nozzle(p_b, prm[P_ATM], prm[T_ATM], area_scale * r_ex * lift_ex, c_d, gamma, r_gas,
+                   crit, choked)
+    m_leak = _nozzle(p_b, prm[P_ATM], prm[T_ATM], leak_area, c_d, gamma, r_gas, crit, choked)
     return m_in, m_ex, m_leak, lift_in, lift_ex
 
 
@@ -349,25 +393,28 @@ def _thermo_reference(exhausting, p_s, prm):
 
 
 @_jit
-def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag):
+def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag, scratch):
     """Advance ``state`` in place by one classical RK4 step of ``dt`` [s] with inputs held.
 
     (4.65) is integrated in its conservative form dm_b/dt = f(P_b, A_p): the chamber air mass
-    m_b is the RK4 variable and each stage recovers P_b from it (4.52)/(4.55)/(4.44). The two
-    forms are the same equation wherever (4.65) is differentiable, but the pressure form's
-    capacitance (4.59) jumps 157x at push-out and at shoe contact, and an RK4 step straddling
-    such a jump in pressure form creates or destroys up to ~4 % of the chamber's air (measured
-    on a 30 psig application at dt = 1e-4 s). In mass form the right-hand side is continuous
-    and the mass that crosses the ports is exactly the mass the chamber gains.
+    (scaled by R T_o / P_o^((gamma-1)/gamma), constant over the step) is the RK4 variable and
+    each stage recovers P_b from it through (4.52)/(4.55)/(4.44). The two forms are the same
+    equation wherever (4.65) is differentiable, but the pressure form's capacitance (4.59)
+    jumps 157x at push-out and at shoe contact, and an RK4 step straddling such a jump in
+    pressure form creates or destroys up to ~4 % of the chamber's air (measured on a 30 psig
+    application at dt = 1e-4 s). In mass form the right-hand side is continuous and the mass
+    that crosses the ports is the mass the chamber gains.
 
     The stagnation reference of T_b (supply, or atmosphere when exhausting) is fixed over a
     step, from the valve phase at its start. Stage pressures are clamped to
     [min(P_atm, P), max(P_s, P)] (module docstring). ``diag`` ends holding the RK4-weighted
     mean (1, 2, 2, 1)/6 of the stage flows and openings, so that a mass flow times ``dt`` is
-    the mass that crossed that port in the step. Discrete states (x_pe reference, governor,
-    phases) are updated after the step.
+    the mass that crossed that port in the step; ``scratch`` is a work array of N_DIAG.
+    Discrete states (x_pe reference, governor, phases) are updated after the step.
     """
     p_atm = prm[P_ATM]
+    gamma = prm[GAMMA]
+    kexp = (gamma - 1.0) / gamma
     res = prm[RES_MODE] > 0.5
     sec = prm[SEC_ON] > 0.5
     p_b0 = state[S_PB]
@@ -378,20 +425,24 @@ def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag):
     comp = state[S_COMP]
     x_pv, x_ppe, x_sv, x_rpe, _f_r = treadle_valve(p_b0, p_sd0, p_s0, f_p, x_p, x_pe, prm)
     po_b, to_b = _thermo_reference(x_pv <= 0.0 and x_ppe > 0.0, p_s0, prm)
-    po_s, to_s = _thermo_reference(x_sv <= 0.0 and x_rpe > 0.0, p_s0, prm)
-    m_b0 = chamber_air_mass(p_b0, po_b, to_b, prm)
-    m_s0 = chamber_air_mass(p_sd0, po_s, to_s, prm)
-    lo_b = chamber_air_mass(min(p_atm, p_b0), po_b, to_b, prm)
-    hi_b = chamber_air_mass(max(p_s0, p_b0), po_b, to_b, prm)
-    lo_s = chamber_air_mass(min(p_atm, p_sd0), po_s, to_s, prm)
-    hi_s = chamber_air_mass(max(p_s0, p_sd0), po_s, to_s, prm)
+    # d(mu)/dt = mdot * R T_o / P_o^((g-1)/g)
+    sc_b = prm[R_GAS] * to_b / po_b ** kexp
+    mu_b0 = _scaled_mass(p_b0, prm)
+    lo_b = min(p_atm, p_b0)
+    hi_b = max(p_s0, p_b0)
+    sc_s = 0.0
+    mu_s0 = 0.0
+    lo_s = min(p_atm, p_sd0)
+    hi_s = max(p_s0, p_sd0)
+    if sec:
+        po_s, to_s = _thermo_reference(x_sv <= 0.0 and x_rpe > 0.0, p_s0, prm)
+        sc_s = prm[R_GAS] * to_s / po_s ** kexp
+        mu_s0 = _scaled_mass(p_sd0, prm)
     # reservoir: isothermal ideal gas, P_res = m_res R T_res / V_res, so integrate P_res
     kr = prm[R_GAS] * prm[T_RES] / prm[V_RES] if res else 0.0
     lo_r = min(p_atm, p_r0)
-    acc = np.zeros(N_DIAG)
-    mb = m_b0
-    ms = m_s0
-    pr = p_r0
+    for i in range(N_DIAG):
+        scratch[i] = 0.0
     sb = 0.0
     ss = 0.0
     sr = 0.0
@@ -400,32 +451,36 @@ def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag):
     kres = 0.0
     for stage in range(4):
         if stage == 0:
-            mb, ms, pr, w, h = m_b0, m_s0, p_r0, 1.0, 0.0
+            h = 0.0
+            w = 1.0
+        elif stage < 3:
+            h = 0.5 * dt
+            w = 2.0
         else:
-            h = 0.5 * dt if stage < 3 else dt
-            w = 2.0 if stage < 3 else 1.0
-            mb = _clamp(m_b0 + h * kb, lo_b, hi_b)
-            ms = _clamp(m_s0 + h * ks, lo_s, hi_s)
-            pr = max(p_r0 + h * kr * kres, lo_r)
-        p_b = chamber_pressure_from_mass(mb, po_b, to_b, prm)
-        p_sd = chamber_pressure_from_mass(ms, po_s, to_s, prm) if sec else p_sd0
-        kb, ks, kres = mass_flows(p_b, p_sd, pr, f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
+            h = dt
+            w = 1.0
+        p_b = p_b0
+        p_sd = p_sd0
+        p_r = p_r0
+        if stage > 0:
+            p_b = _clamp(_pressure_from_scaled_mass(mu_b0 + h * sc_b * kb, prm), lo_b, hi_b)
+            if sec:
+                p_sd = _clamp(_pressure_from_scaled_mass(mu_s0 + h * sc_s * ks, prm),
+                              lo_s, hi_s)
+            p_r = max(p_r0 + h * kr * kres, lo_r)
+        kb, ks, kres = mass_flows(p_b, p_sd, p_r, f_p, x_p, p_supply_in, x_pe, comp, prm, diag)
         sb += w * kb
         ss += w * ks
         sr += w * kres
-        acc += w * diag
+        for i in range(N_DIAG):
+            scratch[i] += w * diag[i]
     for i in range(N_DIAG):
-        diag[i] = acc[i] / 6.0
+        diag[i] = scratch[i] / 6.0
     # the pressure clamps only remove the round-off of the mass -> pressure inversion
-    m_b = _clamp(m_b0 + dt / 6.0 * sb, lo_b, hi_b)
-    p_b = _clamp(chamber_pressure_from_mass(m_b, po_b, to_b, prm),
-                 min(p_atm, p_b0), max(p_s0, p_b0))
+    p_b = _clamp(_pressure_from_scaled_mass(mu_b0 + dt / 6.0 * sc_b * sb, prm), lo_b, hi_b)
+    p_sd = p_sd0
     if sec:
-        p_sd = _clamp(chamber_pressure_from_mass(_clamp(m_s0 + dt / 6.0 * ss, lo_s, hi_s),
-                                                 po_s, to_s, prm),
-                      min(p_atm, p_sd0), max(p_s0, p_sd0))
-    else:
-        p_sd = p_sd0
+        p_sd = _clamp(_pressure_from_scaled_mass(mu_s0 + dt / 6.0 * sc_s * ss, prm), lo_s, hi_s)
     p_r = max(p_r0 + dt / 6.0 * kr * sr, lo_r)
     state[S_PB] = p_b
     state[S_PSD] = p_sd
@@ -472,12 +527,13 @@ def advance(state, f_p, x_p, p_supply_in, t_span, dt, prm, diag, mass_in):
     n_full = int(math.floor(t_span / dt + 1e-9))
     rem = t_span - n_full * dt
     steps = 0
+    scratch = np.empty(N_DIAG)
     for _ in range(n_full):
-        rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag)
+        rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag, scratch)
         _accumulate(mass_in, diag, dt)
         steps += 1
     if rem > 1e-9 * dt:
-        rk4_step(state, f_p, x_p, p_supply_in, rem, prm, diag)
+        rk4_step(state, f_p, x_p, p_supply_in, rem, prm, diag, scratch)
         _accumulate(mass_in, diag, rem)
         steps += 1
     return steps

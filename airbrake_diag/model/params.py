@@ -171,7 +171,9 @@ class ModelParams:
         flat["leak_area_m2"] = self.faults.leak_area_m2
         flat["flow_area_scale"] = self.faults.flow_area_scale
         flat["secondary_leak_area_m2"] = self.faults.secondary_leak_area_m2
-        return np.array([float(flat[name]) for name in kernel.PARAM_NAMES], dtype=np.float64)
+        flat.update(dict.fromkeys(kernel.DERIVED_NAMES, 0.0))
+        vec = np.array([float(flat[name]) for name in kernel.PARAM_NAMES], dtype=np.float64)
+        return kernel.fill_derived(vec)
 
     def perturbed(self, fraction: float, rng: np.random.Generator) -> ModelParams:
         """Every Table I value scaled by an independent uniform factor in [1-f, 1+f].
