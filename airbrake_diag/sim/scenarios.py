@@ -23,8 +23,12 @@ from airbrake_diag.units import PSI_PA
 
 #: Plunger travel [m] at the force of a full application (assumption, see module docstring).
 PLUNGER_TRAVEL_FULL_M = 0.012
-#: A full application asks for this multiple of the force that balances supply pressure.
-FULL_FORCE_MARGIN = 1.25
+#: A full application asks for this multiple of the force that balances supply pressure in
+#: the primary circuit alone. With the secondary circuit on, the primary piston must also push
+#: the relay piston open against secondary pressure on A'_rp (~0.7 kN at 90 psig), which a
+#: margin of 1.6 covers, so that a full application saturates both circuits as an E-7 does.
+#: 1.6 x ~1.8 kN at 100 psig is ~2.9 kN at the plunger, ~0.7 kN at the foot with a 4:1 pedal.
+FULL_FORCE_MARGIN = 1.6
 
 
 @dataclass(frozen=True)
