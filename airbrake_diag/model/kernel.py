@@ -401,9 +401,9 @@ def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag, scratch):
     each stage recovers P_b from it through (4.52)/(4.55)/(4.44). The two forms are the same
     equation wherever (4.65) is differentiable, but the pressure form's capacitance (4.59)
     jumps 157x at push-out and at shoe contact, and an RK4 step straddling such a jump in
-    pressure form creates or destroys up to ~4 % of the chamber's air (measured on a 30 psig
-    application at dt = 1e-4 s). In mass form the right-hand side is continuous and the mass
-    that crosses the ports is the mass the chamber gains.
+    pressure form creates air (measured on a 30 psig application at dt = 1e-4 s: 25 % too much
+    during the push-out plateau, 1.9 % at the end). In mass form the right-hand side is
+    continuous and the mass that crosses the ports is the mass the chamber gains.
 
     The stagnation reference of T_b (supply, or atmosphere when exhausting) is fixed over a
     step, from the valve phase at its start. Stage pressures are clamped to
