@@ -155,9 +155,10 @@ def test_mass_balance_inlet_flow_equals_chamber_mass_change(params, psig, p_atm,
         force, plunger = force_for_gauge_n(params, gauge_psig * PSI_PA, ps), 0.006
     model = BrakeModel(params, supply_pa=ps)
     model.set_inputs(force, plunger, ps)
-    assert model.valve_phase == ValvePhase.APPLY
     prm = params.kernel_vector()
     m0 = kernel.chamber_air_mass(p_atm, ps, params.flow.t_o_k, prm)
+    model.advance_to(1e-4)
+    assert model.valve_phase == ValvePhase.APPLY  # so the first step used the supply T_b
     model.advance_to(1.0)
     m1 = kernel.chamber_air_mass(model.chamber_pa, ps, params.flow.t_o_k, prm)
     admitted = model.port_mass_kg[0]

@@ -105,6 +105,11 @@ class BrakeModel:
         self._p_supply = p_res if self._reservoir else (
             self._p_atm if supply_pa is None else float(supply_pa))
         self._state[kernel.S_XPE] = 0.0
+        # queued input changes (set_inputs_at), integrated by the next advance_to
+        self._pend_t = np.empty(64)
+        self._pend_in = np.empty((64, 3))
+        self._n_pend = 0
+        self._held = np.empty(3)
         self._refresh_phase()
 
     # ------------------------------------------------------------------ inputs
@@ -113,13 +118,45 @@ class BrakeModel:
         """Set the inputs held from now on.
 
         ``pedal_force_n`` F_p [N], ``plunger_m`` x_p [m], ``supply_pa`` regulated supply P_s
-        [Pa abs] (ignored in reservoir mode, where the reservoir state is the supply).
+        [Pa abs] (ignored in reservoir mode, where the reservoir state is the supply). Cheap:
+        nothing is evaluated until the next step, so :attr:`valve_phase` and the flows keep
+        describing the last step (the daemon sets inputs once per frame).
         """
+        self._flush()
         self._f_p = float(pedal_force_n)
         self._x_p = float(plunger_m)
         if supply_pa is not None:
             self._p_supply = float(supply_pa)
-        self._refresh_phase()
+
+    def set_inputs_at(self, t_s: float, pedal_force_n: float, plunger_m: float,
+                      supply_pa: float) -> None:
+        """Queue an input change that takes effect at ``t_s`` [s] (>= the model's time).
+
+        Equivalent to ``advance_to(t_s); set_inputs(...)`` but integrated lazily: the queued
+        changes are integrated in one compiled call by the next :meth:`advance_to`. A time at
+        or before the model's own sets the inputs at once.
+        """
+        t_s = float(t_s)
+        if t_s <= self.t_s and self._n_pend == 0:
+            self.set_inputs(pedal_force_n, plunger_m, supply_pa)
+            return
+        if self._n_pend == len(self._pend_t) or (
+                self._n_pend and t_s < self._pend_t[self._n_pend - 1]):
+            self.advance_to(t_s)
+            self.set_inputs(pedal_force_n, plunger_m, supply_pa)
+            return
+        k = self._n_pend
+        self._pend_t[k] = t_s
+        row = self._pend_in[k]
+        row[0] = pedal_force_n
+        row[1] = plunger_m
+        row[2] = supply_pa
+        self._n_pend = k + 1
+
+    def _flush(self) -> None:
+        """Integrate queued input changes (see :meth:`set_inputs_at`) up to the last one."""
+        if self._n_pend:
+            self.advance_to(float(self._pend_t[self._n_pend - 1]))
 
     # ----------------------------------------------------------------- advance
     def advance_to(self, t_s: float) -> int:
@@ -128,14 +165,44 @@ class BrakeModel:
         A time earlier than the model's own is a no-op (returns 0): the caller decides what a
         backwards timestamp means.
         """
-        span = float(t_s) - self.t_s
+        t_s = float(t_s)
+        if self._n_pend:
+            n_use = int(np.searchsorted(self._pend_t[:self._n_pend], t_s, side="right"))
+            if n_use:
+                held = self._held
+                held[0], held[1], held[2] = self._f_p, self._x_p, self._p_supply
+                end = max(t_s, self.t_s)
+                n = kernel.advance_schedule(self._state, self._pend_t, self._pend_in, n_use,
+                                            held, self.t_s, end, self._dt, self._prm,
+                                            self._diag, self.port_mass_kg)
+                self._f_p, self._x_p, self._p_supply = (float(held[0]), float(held[1]),
+                                                        float(held[2]))
+                rest = self._n_pend - n_use
+                if rest:
+                    self._pend_t[:rest] = self._pend_t[n_use:self._n_pend]
+                    self._pend_in[:rest] = self._pend_in[n_use:self._n_pend]
+                self._n_pend = rest
+                self.t_s = end
+                self.steps += n
+                return n
+        span = t_s - self.t_s
         if span <= 0.0:
             return 0
         n = kernel.advance(self._state, self._f_p, self._x_p, self._p_supply, span, self._dt,
                            self._prm, self._diag, self.port_mass_kg)
-        self.t_s = float(t_s)
+        self.t_s = t_s
         self.steps += n
         return n
+
+    def resync(self, t_s: float, chamber_pa: float) -> None:
+        """Jump to time ``t_s`` [s] without integrating and take the chamber pressure
+        ``chamber_pa`` [Pa abs] from a measurement (after a data gap or a clock jump)."""
+        if self._n_pend:  # inputs queued before the jump take effect at once, unintegrated
+            last = self._pend_in[self._n_pend - 1]
+            self._n_pend = 0
+            self.set_inputs(last[0], last[1], last[2])
+        self.t_s = float(t_s)
+        self.reset_chamber(chamber_pa)
 
     def reset_chamber(self, chamber_pa: float, secondary_pa: float | None = None) -> None:
         """Resynchronise the chamber pressure [Pa abs] to a measurement (after a data gap)."""

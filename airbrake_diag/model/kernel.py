@@ -540,6 +540,30 @@ def advance(state, f_p, x_p, p_supply_in, t_span, dt, prm, diag, mass_in):
 
 
 @_jit
+def advance_schedule(state, seg_t, seg_in, n_seg, held, t_now, t_end, dt, prm, diag, mass_in):
+    """Advance from ``t_now`` to ``t_end`` [s] through queued input changes.
+
+    Row k of ``seg_in`` (force [N], plunger [m], supply [Pa abs]) takes effect at
+    ``seg_t[k]``; before the first change the inputs in ``held`` apply, and ``held`` ends
+    holding the last row. Identical to alternating :func:`advance` and setting inputs in
+    Python, with one call instead of one per change. Returns the number of RK4 steps.
+    """
+    steps = 0
+    t = t_now
+    for k in range(n_seg):
+        tk = seg_t[k]
+        if tk > t:
+            steps += advance(state, held[0], held[1], held[2], tk - t, dt, prm, diag, mass_in)
+            t = tk
+        held[0] = seg_in[k, 0]
+        held[1] = seg_in[k, 1]
+        held[2] = seg_in[k, 2]
+    if t_end > t:
+        steps += advance(state, held[0], held[1], held[2], t_end - t, dt, prm, diag, mass_in)
+    return steps
+
+
+@_jit
 def _accumulate(mass_in, diag, dt):
     mass_in[0] += diag[D_MIN] * dt
     mass_in[1] += diag[D_MEX] * dt

@@ -176,10 +176,11 @@ class ModelParams:
         return kernel.fill_derived(vec)
 
     def perturbed(self, fraction: float, rng: np.random.Generator) -> ModelParams:
-        """Every Table I value scaled by an independent uniform factor in [1-f, 1+f].
+        """Every measured Table I value of the valve and chamber scaled by an independent
+        uniform factor in [1-f, 1+f] (:data:`TABLE_I_FIELDS`).
 
-        Only the thesis's measured values are perturbed (not gamma, R, the assumptions or
-        the numerics): it models a real valve and chamber that differ from the bench unit.
+        Not perturbed: gamma, R, the surroundings (P_atm, T_o), the assumptions and the
+        numerics. It models a real valve and chamber that differ from the bench unit.
         """
         out = self
         for section, names in TABLE_I_FIELDS.items():
@@ -195,8 +196,10 @@ TABLE_I_FIELDS: dict[str, tuple[str, ...]] = {
     "primary": ("a_pv_m2", "a_pv1_m2", "a_pp_m2", "k_ss_n_per_m", "f_1_n", "k_2_n_per_m",
                 "l_1_n", "l_2_n_per_m", "x_pt_m", "r_pv_m", "r_pp_m"),
     "chamber": ("a_b_m2", "k_b_n_per_m", "f_kbi_n", "v_o1_m3", "x_bmax_m"),
-    "flow": ("c_d", "t_o_k", "p_atm_pa"),
+    "flow": ("c_d",),
 }
+# P_atm and T_o are in Table I too, but they describe the surroundings, not the valve or
+# chamber; perturbing P_atm would also shift the gauge zero of every pressure.
 
 
 def _default_config_text() -> str:
