@@ -1,0 +1,348 @@
+"""The lockstep pipeline: raw frames in, decoded samples, model estimates and health out.
+
+One :meth:`Pipeline.step` serves the live daemon and replay alike. It never reads a clock:
+time arrives with the frame (``RawFrame.t_ns``) or with :meth:`Pipeline.tick`, so the same
+frames give the same records, byte for byte.
+
+Lockstep, per chamber: the model (one :class:`BrakeModel` per configured chamber) is advanced
+to each frame's timestamp in fixed dt steps with the latest inputs held (zero-order hold). A
+treadle or supply frame first advances every model to its timestamp with the old inputs, then
+sets the new ones. A chamber frame advances its model and yields the residual measured minus
+predicted. Rules for imperfect input:
+
+* stale inputs (no treadle or supply frame for ``timeout_periods`` nominal periods): the
+  models stop integrating; when inputs return, each model is resynchronised to its next
+  chamber measurement (flagged ``resynced``) instead of integrating across the gap;
+* a frame older than the last one from the same source is out of order: counted, logged
+  raw, not fed to the model; the same counter and data again is a duplicate, likewise;
+* a jump backwards of the frame clock by more than ``BACKWARD_JUMP_S`` (a replayed log
+  restarted, a clock step) resets the lockstep state and resynchronises every model;
+* counter jumps count lost frames; values outside the configured plausible range are counted
+  as out of range and not used; J1939 not-available values are counted and not used;
+* error frames and bus-off are counted and reported.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from airbrake_diag.canbus.codec import DecodeProblem, FrameCodec
+from airbrake_diag.model import BrakeModel
+from airbrake_diag.records import (
+    ChamberEstimate,
+    HealthEvent,
+    HealthSnapshot,
+    PressureSample,
+    RawFrame,
+    TreadleSample,
+)
+from airbrake_diag.vehicle import VehicleConfig
+
+#: A frame clock jump backwards larger than this [s] restarts the lockstep state.
+BACKWARD_JUMP_S = 1.0
+#: Health snapshots are emitted every this much frame time [ns].
+SNAPSHOT_PERIOD_NS = 1_000_000_000
+#: CAN error class bit for bus-off in SocketCAN error frames (linux/can/error.h CAN_ERR_BUSOFF).
+CAN_ERR_BUSOFF = 0x40
+
+COUNTERS = (
+    "frames", "frames_other", "treadle", "chamber", "supply", "error_frames", "bus_off",
+    "short_frame", "not_available", "unknown_source", "decode_error", "out_of_range",
+    "out_of_order", "duplicate", "lost", "time_jump_back", "resync", "stale_skipped",
+)
+
+
+@dataclass
+class _Source:
+    """Book-keeping for one message source (treadle, supply or a chamber)."""
+
+    name: str
+    timeout_ns: int
+    last_t_ns: int | None = None
+    last_counter: int | None = None
+    last_data: bytes = b""
+    stale: bool = True
+    window_count: int = 0
+    rate_hz: float = 0.0
+
+
+class _Chamber:
+    __slots__ = ("config", "model", "needs_resync", "sum_sq", "n_res", "p_atm")
+
+    def __init__(self, config, model: BrakeModel, p_atm: float) -> None:
+        self.config = config
+        self.model = model
+        self.needs_resync = True
+        self.sum_sq = 0.0
+        self.n_res = 0
+        self.p_atm = p_atm
+
+
+class Pipeline:
+    """Decode, lockstep model and health for one vehicle. Pure: time is in the data."""
+
+    def __init__(self, vehicle: VehicleConfig, codec: FrameCodec | None = None) -> None:
+        self.vehicle = vehicle
+        self.codec = codec or FrameCodec(vehicle)
+        timing = vehicle.timing
+        t_out = int(round(timing.timeout_s * 1e9))
+        air1 = vehicle.inputs.supply == "air1"
+        self._treadle = _Source("treadle", t_out)
+        self._supply = _Source("supply", int(round(timing.air1_timeout_s * 1e9)) if air1
+                               else t_out)
+        self._chambers: dict[str, _Chamber] = {}
+        self._chamber_src: dict[str, _Source] = {}
+        for c in vehicle.chambers:
+            params = vehicle.model_for(c)
+            self._chambers[c.id] = _Chamber(c, BrakeModel(params), params.flow.p_atm_pa)
+            self._chamber_src[c.id] = _Source(c.id, t_out)
+        self._sources = [self._treadle, self._supply, *self._chamber_src.values()]
+        self.counters = dict.fromkeys(COUNTERS, 0)
+        self._lo_kpa, self._hi_kpa = timing.out_of_range_kpa
+        self._max_force = timing.max_pedal_force_n
+        self._max_plunger = timing.max_plunger_mm
+        self._p_atm = vehicle.model.flow.p_atm_pa
+        self._force_n = 0.0
+        self._plunger_m = 0.0
+        self._supply_pa: float | None = None
+        self._t_last_ns: int | None = None
+        self._t_model_ns: int | None = None
+        self._next_snapshot_ns: int | None = None
+        self._window_start_ns: int | None = None
+
+    # ------------------------------------------------------------------ public
+    @property
+    def inputs_live(self) -> bool:
+        """True when both treadle and supply inputs are fresh."""
+        return not self._treadle.stale and not self._supply.stale
+
+    def step(self, frame: RawFrame) -> list:
+        """Process one frame; returns the records it produced, in order."""
+        out: list = []
+        t = frame.t_ns
+        self.counters["frames"] += 1
+        if self._t_last_ns is not None and t < self._t_last_ns - BACKWARD_JUMP_S * 1e9:
+            self._restart(t, out)
+        self._check_timeouts(t, out)
+        if frame.is_error:
+            self._error_frame(frame, out)
+        else:
+            decoded = self.codec.decode(frame)
+            if decoded is None:
+                self.counters["frames_other"] += 1
+            elif isinstance(decoded, DecodeProblem):
+                self.counters[decoded.kind] += 1
+                out.append(HealthEvent(t, decoded.kind, decoded.source, decoded.detail))
+            elif isinstance(decoded, TreadleSample):
+                self._on_treadle(decoded, frame, out)
+            elif decoded.kind == "chamber":
+                self._on_chamber(decoded, frame, out)
+            else:
+                self._on_supply(decoded, frame, out)
+        if self._t_last_ns is None or t > self._t_last_ns:
+            self._t_last_ns = t
+        self._maybe_snapshot(t, out)
+        return out
+
+    def tick(self, t_ns: int) -> list:
+        """Advance the health clock without a frame (the daemon calls this when the bus is
+        quiet, so that timeouts fire); returns the records produced."""
+        out: list = []
+        if self._t_last_ns is not None and t_ns < self._t_last_ns:
+            return out
+        self._check_timeouts(t_ns, out)
+        self._maybe_snapshot(t_ns, out)
+        return out
+
+    def run(self, frames: Iterable[RawFrame]) -> list:
+        """All records of a whole sequence of frames (replay helper)."""
+        out: list = []
+        for f in frames:
+            out.extend(self.step(f))
+        return out
+
+    def snapshot(self, t_ns: int) -> HealthSnapshot:
+        rms = {cid: (math.sqrt(ch.sum_sq / ch.n_res) if ch.n_res else 0.0)
+               for cid, ch in self._chambers.items()}
+        return HealthSnapshot(
+            t_ns=t_ns, counters=dict(self.counters),
+            rates_hz={s.name: s.rate_hz for s in self._sources},
+            stale=tuple(s.name for s in self._sources if s.stale),
+            residual_rms_kpa=rms)
+
+    # ----------------------------------------------------------------- sources
+    def _accept(self, src: _Source, t: int, counter: int | None, data: bytes,
+                out: list) -> bool:
+        """Order, duplicate and loss checks for one source; True if the sample is usable."""
+        if src.last_t_ns is not None:
+            if t < src.last_t_ns:
+                self.counters["out_of_order"] += 1
+                out.append(HealthEvent(t, "out_of_order", src.name,
+                                       f"{(src.last_t_ns - t) / 1e6:.3f} ms older than the last"))
+                return False
+            if counter is not None and counter == src.last_counter and data == src.last_data:
+                self.counters["duplicate"] += 1
+                out.append(HealthEvent(t, "duplicate", src.name, f"counter {counter} repeated"))
+                return False
+            if counter is not None and src.last_counter is not None:
+                gap = (counter - src.last_counter) % 251 - 1
+                if 0 < gap < 125:
+                    self.counters["lost"] += gap
+                    out.append(HealthEvent(t, "lost", src.name, f"{gap} frame(s) missing"))
+        if src.stale:
+            src.stale = False
+            if src.last_t_ns is not None:
+                out.append(HealthEvent(t, "fresh", src.name, "frames resumed"))
+        src.last_t_ns = t
+        src.last_counter = counter
+        src.last_data = data
+        src.window_count += 1
+        return True
+
+    def _advance_models(self, t: int) -> None:
+        if not self.inputs_live:
+            return
+        if self._t_model_ns is not None and t <= self._t_model_ns:
+            return
+        self._t_model_ns = t
+        ts = t * 1e-9
+        for ch in self._chambers.values():
+            if not ch.needs_resync:
+                ch.model.advance_to(ts)
+
+    def _set_inputs(self, t: int, live: bool) -> None:
+        """New inputs from frame time ``t``: queued in each model (integrated lazily at the
+        next chamber frame) while inputs are live, set at once otherwise."""
+        supply = self._supply_pa if self._supply_pa is not None else self._p_atm
+        ts = t * 1e-9
+        for ch in self._chambers.values():
+            if live and not ch.needs_resync:
+                ch.model.set_inputs_at(ts, self._force_n, self._plunger_m, supply)
+            else:
+                ch.model.set_inputs(self._force_n, self._plunger_m, supply)
+
+    def _on_treadle(self, s: TreadleSample, frame: RawFrame, out: list) -> None:
+        self.counters["treadle"] += 1
+        if not (0.0 <= s.pedal_force_n <= self._max_force
+                and 0.0 <= s.plunger_mm <= self._max_plunger):
+            self.counters["out_of_range"] += 1
+            out.append(HealthEvent(s.t_ns, "out_of_range", "treadle",
+                                   f"force {s.pedal_force_n:g} N, plunger {s.plunger_mm:g} mm"))
+            return
+        was_live = self.inputs_live
+        if not self._accept(self._treadle, s.t_ns, s.counter, frame.data, out):
+            return
+        out.append(s)
+        self._force_n = s.pedal_force_n
+        self._plunger_m = s.plunger_mm * 1e-3
+        self._set_inputs(s.t_ns, was_live)
+
+    def _on_supply(self, s: PressureSample, frame: RawFrame, out: list) -> None:
+        self.counters["supply"] += 1
+        if not self._lo_kpa <= s.pressure_kpa <= self._hi_kpa:
+            self.counters["out_of_range"] += 1
+            out.append(HealthEvent(s.t_ns, "out_of_range", "supply", f"{s.pressure_kpa:g} kPa"))
+            return
+        was_live = self.inputs_live
+        if not self._accept(self._supply, s.t_ns, s.counter, frame.data, out):
+            return
+        out.append(s)
+        self._supply_pa = self._p_atm + max(s.pressure_kpa, 0.0) * 1e3
+        self._set_inputs(s.t_ns, was_live)
+
+    def _on_chamber(self, s: PressureSample, frame: RawFrame, out: list) -> None:
+        self.counters["chamber"] += 1
+        ch = self._chambers[s.chamber_id]
+        if not self._lo_kpa <= s.pressure_kpa <= self._hi_kpa:
+            self.counters["out_of_range"] += 1
+            out.append(HealthEvent(s.t_ns, "out_of_range", s.chamber_id,
+                                   f"{s.pressure_kpa:g} kPa"))
+            return
+        if not self._accept(self._chamber_src[s.chamber_id], s.t_ns, s.counter, frame.data,
+                            out):
+            return
+        out.append(s)
+        if not self.inputs_live:
+            self.counters["stale_skipped"] += 1
+            ch.needs_resync = True
+            return
+        self._advance_models(s.t_ns)
+        model = ch.model
+        resynced = False
+        measured_pa = ch.p_atm + s.pressure_kpa * 1e3
+        if ch.needs_resync:
+            model.resync(max(model.t_s, s.t_ns * 1e-9), max(measured_pa, ch.p_atm))
+            ch.needs_resync = False
+            resynced = True
+            self.counters["resync"] += 1
+            out.append(HealthEvent(s.t_ns, "resync", ch.config.id,
+                                   "model resynchronised to the measurement"))
+        predicted_kpa = (model.chamber_pa - ch.p_atm) * 1e-3
+        residual = s.pressure_kpa - predicted_kpa
+        if not resynced:
+            ch.sum_sq += residual * residual
+            ch.n_res += 1
+        out.append(ChamberEstimate(
+            t_ns=s.t_ns, chamber_id=ch.config.id, measured_kpa=s.pressure_kpa,
+            predicted_kpa=predicted_kpa, residual_kpa=residual,
+            pushrod_mm=model.pushrod_m * 1e3, valve_phase=model.valve_phase.label,
+            chamber_phase=model.chamber_phase,
+            supply_kpa=(model.supply_pa - ch.p_atm) * 1e-3, resynced=resynced))
+
+    # ------------------------------------------------------------------ health
+    def _error_frame(self, frame: RawFrame, out: list) -> None:
+        self.counters["error_frames"] += 1
+        if frame.arbitration_id & CAN_ERR_BUSOFF:
+            self.counters["bus_off"] += 1
+            out.append(HealthEvent(frame.t_ns, "bus_off", frame.channel or "bus",
+                                   "controller went bus-off"))
+        else:
+            out.append(HealthEvent(frame.t_ns, "error_frame", frame.channel or "bus",
+                                   f"error class 0x{frame.arbitration_id:08X}"))
+
+    def _check_timeouts(self, t: int, out: list) -> None:
+        for src in self._sources:
+            if src.stale or src.last_t_ns is None:
+                continue
+            if t - src.last_t_ns > src.timeout_ns:
+                src.stale = True
+                out.append(HealthEvent(t, "stale", src.name,
+                                       f"no frame for {(t - src.last_t_ns) / 1e6:.1f} ms"))
+                if src is self._treadle or src is self._supply:
+                    for ch in self._chambers.values():
+                        ch.needs_resync = True
+                    # integrate up to the last good input time, not across the gap
+                    self._advance_models(src.last_t_ns)
+
+    def _restart(self, t: int, out: list) -> None:
+        self.counters["time_jump_back"] += 1
+        out.append(HealthEvent(t, "time_jump_back", "clock",
+                               f"frame clock went back {(self._t_last_ns - t) / 1e9:.3f} s"))
+        for src in self._sources:
+            src.last_t_ns = None
+            src.last_counter = None
+            src.stale = True
+        for ch in self._chambers.values():
+            ch.needs_resync = True
+            ch.model.resync(t * 1e-9, ch.model.chamber_pa)
+        self._t_model_ns = None
+        self._t_last_ns = None
+        self._next_snapshot_ns = None
+        self._window_start_ns = None
+
+    def _maybe_snapshot(self, t: int, out: list) -> None:
+        if self._next_snapshot_ns is None:
+            self._next_snapshot_ns = t + SNAPSHOT_PERIOD_NS
+            self._window_start_ns = t
+            return
+        if t < self._next_snapshot_ns:
+            return
+        span = (t - self._window_start_ns) * 1e-9
+        for src in self._sources:
+            src.rate_hz = src.window_count / span if span > 0 else 0.0
+            src.window_count = 0
+        self._window_start_ns = t
+        self._next_snapshot_ns = t + SNAPSHOT_PERIOD_NS
+        out.append(self.snapshot(t))
