@@ -1,0 +1,2 @@
+"""Diagnostics on top of the lockstep model: applications and FMVSS timing, fault decisions,
+estimation, DM1."""
