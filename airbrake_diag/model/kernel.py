@@ -116,9 +116,12 @@ def nozzle_mass_flow(p_b, p_o, t_o, area, c_d, gamma, r_gas):
     return _nozzle(p_b, p_o, t_o, area, c_d, gamma, r_gas, crit, choked)
 
 
+@_jit
 def fill_derived(prm):
     """Fill the derived slots of a parameter vector in place (constants of the hot path)."""
-    prm[CRIT], prm[CHOKED] = _nozzle_constants(prm[GAMMA])
+    crit, choked = _nozzle_constants(prm[GAMMA])
+    prm[CRIT] = crit
+    prm[CHOKED] = choked
     prm[P_T] = prm[P_ATM] + prm[F_KBI] / prm[A_B]
     prm[P_C] = prm[P_T] + prm[K_B] * prm[X_BMAX] / prm[A_B]
     prm[MU_T] = prm[P_T] ** (1.0 / prm[GAMMA]) * prm[V_O1]
