@@ -5,6 +5,7 @@
     AirbrakeDiagError            root: anything this package raises on purpose
      +-- ConfigError             a configuration file or value is unusable (fatal at start-up)
      +-- InputDataError          an input file (CSV, log) is malformed; says file, row, column
+     |    +-- LogFormatError     a recorded log (MCAP, candump) is unreadable or truncated
      +-- ScenarioError           an unknown scenario or a fault specification that makes no sense
 
 The command line turns any of these into a one-line message and exit status 2; anything else
@@ -28,3 +29,9 @@ class InputDataError(AirbrakeDiagError):
 
 class ScenarioError(AirbrakeDiagError):
     """An unknown scenario name or an impossible fault specification."""
+
+
+class LogFormatError(InputDataError):
+    """A recorded log (MCAP or candump) cannot be read: not the format, truncated or corrupt.
+
+    Says which file and, where it can, the byte offset or line number."""

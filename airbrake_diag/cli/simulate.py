@@ -4,6 +4,14 @@ Optionally injects faults into the simulated plant (:mod:`airbrake_diag.sim.faul
 samples the chamber pressure through a sensor model (:mod:`airbrake_diag.sim.sensors`).
 Inputs are built and read with the nominal parameters (the driver and the supply are the same);
 the model runs with the faulted ones (the plant differs).
+
+``--out`` chooses the output by its suffix: ``.csv`` (or any other) the model outputs as CSV;
+``.log`` a candump log and ``.mcap`` an MCAP log of the CAN frames of the DBC contract
+(:func:`airbrake_diag.sim.frames.simulate_frames`: treadle, supply and one frame per chamber
+per sample, the chamber pressures through the sensor model), which ``airbrake-diag replay``
+reads. Frame logs simulate the vehicle of ``--vehicle`` with its model; the faults act on the
+chambers of ``--fault-chamber`` (default: the first). The MCAP log also holds the plant's
+truth at each chamber frame on ``/sim/truth/<chamber>``.
 """
 
 from __future__ import annotations
@@ -101,8 +109,16 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     source.add_argument("--list-scenarios", action="store_true",
                         help="list the built-in scenarios and exit")
     out = parser.add_argument_group("output")
-    out.add_argument("--out", metavar="OUT.csv",
-                     help="output CSV (required with --inputs)")
+    out.add_argument("--out", metavar="OUT.csv|OUT.log|OUT.mcap",
+                     help="output: model outputs as CSV; .log: a candump log of the CAN "
+                          "frames; .mcap: an MCAP log of the frames and the plant truth "
+                          "(required with --inputs)")
+    out.add_argument("--vehicle", metavar="VEHICLE.toml",
+                     help="vehicle config of a .log/.mcap output (default: "
+                          "configs/vehicle_bench.toml); its model_config is the model")
+    out.add_argument("--fault-chamber", metavar="ID", action="append",
+                     help="with a .log/.mcap output: the chamber the faults act on (repeat "
+                          "for several; 'all' for every chamber; default: the first)")
     out.add_argument("--extra-columns", action="store_true",
                      help="append chamber_phase,supply_kPa,mass_flow_g_s,secondary_kPa")
     out.add_argument("--export-inputs", metavar="FILE.csv",
@@ -117,7 +133,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         fault.add_argument(f.flag, dest=f.dest, type=f.type, default=None, metavar=f.metavar,
                            help=f.help)
     sensor = parser.add_argument_group(
-        "sensor model (measured chamber pressure; needs --measured or --plot)")
+        "sensor model (measured chamber pressure; needs --measured, --plot or a .log/.mcap "
+        "--out)")
     sensor.add_argument("--measured", metavar="FILE.csv",
                         help="write measured chamber pressure as time_s,chamber_kPa")
     for f in SENSOR_FLAGS:
@@ -148,10 +165,28 @@ def run(args: argparse.Namespace) -> int:
     if args.inputs is not None and args.rate_hz is not None:
         raise AirbrakeDiagError("--rate-hz applies to --scenario only (a CSV has its own times)")
     sensor_given = any(getattr(args, f.dest) is not None for f in SENSOR_FLAGS)
-    if sensor_given and args.measured is None and args.plot is None:
-        raise AirbrakeDiagError("sensor flags need --measured FILE.csv or --plot FILE.png")
+    frames_out = args.out is not None and _frame_format(args.out) is not None
+    if sensor_given and args.measured is None and args.plot is None and not frames_out:
+        raise AirbrakeDiagError("sensor flags need --measured FILE.csv, --plot FILE.png or "
+                                "--out FILE.log|FILE.mcap")
+    if not frames_out and (args.vehicle is not None or args.fault_chamber is not None):
+        raise AirbrakeDiagError("--vehicle and --fault-chamber apply to a .log or .mcap --out")
+    if frames_out and args.config is not None:
+        raise AirbrakeDiagError("a .log/.mcap output simulates the vehicle's model: give "
+                                "--vehicle VEHICLE.toml (its model_config), not --config")
+    if frames_out and args.sensor_rate_hz is not None:
+        raise AirbrakeDiagError("a .log/.mcap output has one frame per sample: use --rate-hz, "
+                                "not --sensor-rate-hz")
 
-    nominal = load_model_params(args)
+    vehicle = None
+    if frames_out:
+        from airbrake_diag.vehicle import load_vehicle
+
+        vehicle = load_vehicle(args.vehicle)
+        targets = _fault_chambers(vehicle, args.fault_chamber)
+        nominal = _model_overrides(vehicle.model, args)
+    else:
+        nominal = load_model_params(args)
     fault_spec = _spec(faults.FaultSpec, FAULT_FLAGS, args)
     faulty = replace(fault_spec, seed=0) != faults.FaultSpec()  # a seed alone is no fault
     if args.inputs is not None:
@@ -180,7 +215,10 @@ def run(args: argparse.Namespace) -> int:
     if faulty:
         print(f"  faults: {faults.describe(fault_spec)}")
     written = []
-    if args.out is not None:
+    if frames_out:
+        written.append(_write_frames(args, vehicle, inputs, fault_spec,
+                                     targets if faulty else []))
+    elif args.out is not None:
         write_outputs_csv(args.out, result, p_atm, extra_columns=args.extra_columns)
         written.append(args.out)
     if args.export_inputs is not None:
@@ -202,3 +240,102 @@ def run(args: argparse.Namespace) -> int:
     if written:
         print("  wrote " + ", ".join(written))
     return 0
+
+
+# ------------------------------------------------------------------ frame logs
+def _frame_format(path: str) -> str | None:
+    """"candump" for ``*.log``, "mcap" for ``*.mcap``, None for a CSV output."""
+    suffix = path.lower().rsplit(".", 1)[-1] if "." in path else ""
+    return {"log": "candump", "mcap": "mcap"}.get(suffix)
+
+
+def _model_overrides(params, args: argparse.Namespace):
+    """``params`` with ``--dt``, ``--secondary`` and ``--supply-mode`` applied."""
+    if args.dt is not None:
+        params = params.replace_section("numerics", dt_s=args.dt)
+    if args.secondary:
+        params = params.replace_section("secondary", enabled=True)
+    if args.supply_mode is not None:
+        params = params.replace_section("supply", mode=args.supply_mode)
+    return params
+
+
+def _fault_chambers(vehicle, requested: list[str] | None) -> list[str]:
+    ids = [c.id for c in vehicle.chambers]
+    if not requested:
+        return ids[:1]
+    if "all" in requested:
+        return ids
+    unknown = sorted(set(requested) - set(ids))
+    if unknown:
+        raise AirbrakeDiagError(f"--fault-chamber {', '.join(unknown)}: not a chamber of "
+                                f"{vehicle.path} (chambers: {', '.join(ids)})")
+    return [i for i in ids if i in requested]
+
+
+def _write_frames(args: argparse.Namespace, vehicle, inputs, fault_spec,
+                  targets: list[str]) -> str:
+    """Simulate the vehicle's frames (the faults on the chambers ``targets``) and write them
+    as a candump or MCAP log; returns a description of what was written."""
+    from dataclasses import replace as dc_replace
+
+    from airbrake_diag.sim.frames import FrameSchedule, simulate_frames
+    from airbrake_diag.sim.sensors import SensorSpec
+
+    plant = {}
+    for c in vehicle.chambers:
+        params = _model_overrides(vehicle.model_for(c), args)
+        plant[c.id] = faults.apply_to_params(params, fault_spec) if c.id in targets else params
+    sensor = None
+    if any(getattr(args, f.dest) is not None for f in SENSOR_FLAGS):
+        sensor = _spec(SensorSpec, SENSOR_FLAGS, args)
+    schedule = FrameSchedule()
+    sim = simulate_frames(vehicle, inputs, plant=plant, sensor=sensor, seed=fault_spec.seed,
+                          schedule=schedule)
+    channel = vehicle.bus.channel
+    frames = [f if f.channel else dc_replace(f, channel=channel) for f in sim.frames]
+    kind = _frame_format(args.out)
+    if kind == "candump":
+        from airbrake_diag.io.candump import write_candump
+
+        writer = write_candump(args.out, frames, default_channel=channel)
+        text = f"{args.out} ({writer.frames} frames, candump)"
+        if writer.truncated_ns:
+            text += f"; {writer.truncated_ns} times floored to the microsecond"
+        return text
+    import heapq
+
+    from airbrake_diag import __version__
+    from airbrake_diag.io.mcap_log import McapLog, json_object, truth_topic
+
+    extra = {"source": "simulate", "scenario": inputs.name,
+             "faults": faults.describe(fault_spec) if targets else "fault-free",
+             "fault_chambers": ",".join(targets), "seed": str(fault_spec.seed),
+             "sensor": "ideal" if sensor is None else repr(sensor)}
+    t_first = float(inputs.t_s[0])
+    with McapLog.open(args.out, vehicle, __version__, extra) as log:
+        streams = [((f.t_ns, 0, k, f) for k, f in enumerate(frames))]
+        for n, cid in enumerate(sim.truth_t_s):
+            streams.append(_truth_stream(
+                log.add_topic(truth_topic(cid), "airbrake_diag.SimTruth"), 1 + n,
+                schedule.t0_ns, t_first, sim.truth_t_s[cid], sim.truth_kpa[cid],
+                sim.truth_pushrod_mm[cid]))
+        n_truth = 0
+        for t_ns, order, _, item in heapq.merge(*streams, key=lambda x: x[:3]):
+            if order == 0:
+                log.write_frame(item)
+            else:
+                channel_id, kpa, mm = item
+                log.write_raw(channel_id, t_ns, json_object(
+                    (("t_ns", t_ns), ("chamber_kpa", kpa), ("pushrod_mm", mm))))
+                n_truth += 1
+    return f"{args.out} ({len(frames)} frames, {n_truth} truth samples, MCAP)"
+
+
+def _truth_stream(channel_id: int, order: int, t0_ns: int, t_first_s: float, times_s,
+                  kpa, pushrod_mm):
+    """(t_ns, order, index, (channel, kPa, mm)) of one chamber's truth, in time order, on the
+    frame clock of :func:`simulate_frames` (t0_ns + time since the first input)."""
+    for j in range(len(times_s)):
+        t_ns = t0_ns + int(round((float(times_s[j]) - t_first_s) * 1e9))
+        yield t_ns, order, j, (channel_id, float(kpa[j]), float(pushrod_mm[j]))

@@ -1,0 +1,155 @@
+"""``airbrake-diag replay``: recorded frames (MCAP or candump log) through the pipeline again.
+
+Writes a new MCAP log with the frames and everything the pipeline derives from them, and/or
+sends the frames to a CAN bus as ``canplayer`` does. Prints one summary line: frames, the
+log's duration, the real-time factor and the residual RMS of each chamber.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from airbrake_diag.errors import AirbrakeDiagError
+
+#: The progress bar is redrawn at most this often [s].
+PROGRESS_REDRAW_S = 0.2
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``replay`` subcommand."""
+    parser = subparsers.add_parser(
+        "replay", help="replay a recorded MCAP or candump log through the pipeline",
+        description="Replay the raw frames of an MCAP log written by airbrake-diag, or of a "
+                    "candump -L log, through the same pipeline as the live daemon, into a new "
+                    "MCAP log (frames, decoded signals, model estimates, health). As fast as "
+                    "possible unless --realtime. Without --config, an MCAP log is replayed "
+                    "with the vehicle config stored in it, a candump log with the bench "
+                    "default.")
+    parser.add_argument("input", metavar="IN.mcap|IN.log", help="recorded log")
+    parser.add_argument("--out", metavar="OUT.mcap",
+                        help="MCAP log to write (required unless --to-bus)")
+    parser.add_argument("--config", metavar="VEHICLE.toml",
+                        help="vehicle config (default: the one stored in an MCAP log, else "
+                             "configs/vehicle_bench.toml)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="pace the frames by their timestamps")
+    progress = parser.add_mutually_exclusive_group()
+    progress.add_argument("--progress", action="store_true", dest="force_progress",
+                          help="show a progress bar on stderr even when it is not a terminal")
+    progress.add_argument("--no-progress", action="store_true", help="no progress bar")
+    bus = parser.add_argument_group("bus output (as canplayer)")
+    bus.add_argument("--to-bus", action="store_true", help="also send every frame to a bus")
+    bus.add_argument("--interface", choices=("virtual", "socketcan"), default="socketcan",
+                     help="python-can interface (default socketcan)")
+    bus.add_argument("--channel", metavar="NAME", help="bus channel, e.g. vcan0 (default: the "
+                                                       "vehicle config's [bus] channel)")
+    parser.set_defaults(func=run)
+
+
+class ProgressBar:
+    """A one-line progress display on a text stream, redrawn at most every 0.2 s."""
+
+    def __init__(self, stream, label: str) -> None:
+        self.stream = stream
+        self.label = label
+        self.t0 = time.monotonic()
+        self.last = 0.0
+        self.drawn = False
+
+    def __call__(self, done: int, total: int | None) -> None:
+        now = time.monotonic()
+        final = total is not None and done >= total
+        if not final and now - self.last < PROGRESS_REDRAW_S:
+            return
+        self.last = now
+        rate = done / (now - self.t0) if now > self.t0 else 0.0
+        if total:
+            width = 30
+            filled = int(width * min(done / total, 1.0))
+            text = (f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                    f"{100 * done / total:3.0f}% {done}/{total} frames, {rate:,.0f} frames/s")
+        else:
+            text = f"\r{self.label} {done} frames, {rate:,.0f} frames/s"
+        self.stream.write(text)
+        self.stream.flush()
+        self.drawn = True
+
+    def end(self) -> None:
+        if self.drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def summary_line(summary, out_path: str | None) -> str:
+    """``replay: N frames, D s of log in W s (Fx real time); residual RMS ...; wrote ...``."""
+    text = (f"replay: {summary.frames} frames, {summary.duration_s:.3f} s of log in "
+            f"{summary.wall_s:.2f} s ({summary.realtime_factor:.1f}x real time)")
+    snap = summary.snapshot
+    if snap is not None and snap.residual_rms_kpa:
+        text += "; residual RMS " + ", ".join(
+            f"{cid} {rms:.3f} kPa" for cid, rms in snap.residual_rms_kpa.items())
+    if out_path is not None:
+        text += f"; wrote {out_path} ({sum(summary.records.values())} messages)"
+    if summary.sent:
+        text += f"; sent {summary.sent} frames"
+    return text
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``replay``; returns the exit status."""
+    from airbrake_diag import __version__
+    from airbrake_diag.replay import replay_file
+    from airbrake_diag.vehicle import load_vehicle
+
+    if args.out is None and not args.to_bus:
+        raise AirbrakeDiagError("--out OUT.mcap is required (or --to-bus)")
+    if not args.to_bus and args.channel is not None:
+        raise AirbrakeDiagError("--channel applies to --to-bus only")
+    vehicle = load_vehicle(args.config) if args.config is not None else None
+    show = not args.no_progress and (args.force_progress or sys.stderr.isatty())
+    bar = ProgressBar(sys.stderr, "replay") if show else None
+    bus = None
+    if args.to_bus:
+        bus = _open_bus(args, vehicle)
+    try:
+        summary, source, used = replay_file(args.input, args.out, vehicle,
+                                            realtime=args.realtime, bus=bus, progress=bar,
+                                            software_version=__version__)
+    except _can_errors() as exc:
+        raise AirbrakeDiagError(f"sending to {args.interface}:{bus.channel_info}: "
+                                f"{exc}") from exc
+    finally:
+        if bar is not None:
+            bar.end()
+        if bus is not None:
+            bus.shutdown()
+    stats = source.candump_stats
+    if stats is not None and stats.skipped:
+        print(f"airbrake-diag replay: {args.input}: {stats.summary()}", file=sys.stderr)
+    if vehicle is None:
+        where = "stored in the log" if used.path.endswith("#vehicle_config") else "default"
+        print(f"vehicle ({where}): {used.name}")
+    print(summary_line(summary, args.out))
+    return 0
+
+
+def _can_errors() -> tuple[type[BaseException], ...]:
+    import can
+
+    return (can.CanError,)
+
+
+def _open_bus(args: argparse.Namespace, vehicle):
+    import can
+
+    channel = args.channel
+    if channel is None:
+        from airbrake_diag.vehicle import load_vehicle
+
+        channel = (vehicle or load_vehicle(None)).bus.channel
+    try:
+        return can.Bus(interface=args.interface, channel=channel)
+    except (OSError, can.CanError) as exc:
+        raise AirbrakeDiagError(f"cannot open {args.interface}:{channel}: {exc}") from exc

@@ -1,0 +1,351 @@
+"""Replay recorded frames through the pipeline: the same :class:`Pipeline.step` as live.
+
+The engine (:func:`replay_frames`, :func:`play_to_bus`) takes frames, a pipeline and sinks and
+never opens a file; time for pacing comes from an injected ``clock`` and ``sleep``, so tests
+need not wait. The shell (:func:`open_frames`, :func:`replay_file`) reads a recorded MCAP or
+candump log and writes a new :class:`~airbrake_diag.io.mcap_log.McapLog`.
+
+As fast as possible by default; ``realtime=True`` paces frames by the frame clock (a frame
+clock jump backwards, such as a log that restarts, re-anchors the pacing).
+Deterministic: the same frames in give byte-identical derived messages out
+(:func:`derived_messages` extracts them for comparison).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tempfile
+import time
+import tomllib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+
+from airbrake_diag.errors import ConfigError, LogFormatError
+from airbrake_diag.io import mcap_log
+from airbrake_diag.io.candump import CandumpLineError, CandumpReader, CandumpStats, parse_line
+from airbrake_diag.io.mcap_log import McapLog
+from airbrake_diag.pipeline import Pipeline
+from airbrake_diag.records import HealthSnapshot, RawFrame
+from airbrake_diag.vehicle import VehicleConfig, load_vehicle
+
+#: Pacing does not sleep for less than this [s]; the shortfall is made up at the next frame.
+MIN_SLEEP_S = 0.0005
+#: The progress callback is called every this many frames (and once at the end).
+PROGRESS_EVERY_FRAMES = 5000
+
+Progress = Callable[[int, "int | None"], None]
+
+
+@dataclass(frozen=True)
+class ReplaySummary:
+    """What a replay did.
+
+    Attributes
+    ----------
+    frames : frames replayed.
+    records : messages written per topic (with a log), else records produced per type.
+    first_t_ns, last_t_ns : frame clock of the first and last frame [ns] (None if no frame).
+    duration_s : frame-clock span first to last frame [s].
+    wall_s : wall time of the replay [s] (from the injected clock).
+    realtime_factor : duration_s / wall_s (inf if the wall time is 0).
+    sent : frames sent to a bus.
+    snapshot : the pipeline's health at the last frame (counters, residual RMS per chamber).
+    """
+
+    frames: int
+    records: dict[str, int]
+    first_t_ns: int | None
+    last_t_ns: int | None
+    duration_s: float
+    wall_s: float
+    realtime_factor: float
+    sent: int = 0
+    snapshot: HealthSnapshot | None = None
+
+
+class _Pacer:
+    """Sleep so that frame ``t_ns`` goes out ``t_ns - t0`` after the first frame."""
+
+    def __init__(self, clock: Callable[[], float], sleep: Callable[[float], None]) -> None:
+        self.clock = clock
+        self.sleep = sleep
+        self.t0_ns: int | None = None
+        self.last_ns = 0
+        self.wall0 = 0.0
+
+    def wait(self, t_ns: int) -> None:
+        if self.t0_ns is None or t_ns < self.last_ns:
+            self.t0_ns, self.wall0 = t_ns, self.clock()
+        self.last_ns = t_ns
+        delay = self.wall0 + (t_ns - self.t0_ns) * 1e-9 - self.clock()
+        if delay >= MIN_SLEEP_S:
+            self.sleep(delay)
+
+
+def to_can_message(frame: RawFrame):
+    """A python-can ``Message`` of a frame (timestamp in s)."""
+    import can
+
+    if frame.is_remote:
+        return can.Message(timestamp=frame.t_ns * 1e-9, arbitration_id=frame.arbitration_id,
+                           is_extended_id=frame.is_extended, is_remote_frame=True,
+                           dlc=len(frame.data), channel=frame.channel or None)
+    return can.Message(timestamp=frame.t_ns * 1e-9, arbitration_id=frame.arbitration_id,
+                       data=frame.data, is_extended_id=frame.is_extended,
+                       is_error_frame=frame.is_error, channel=frame.channel or None)
+
+
+def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog | None = None,
+                  *, bus=None, realtime: bool = False,
+                  clock: Callable[[], float] = time.monotonic,
+                  sleep: Callable[[float], None] = time.sleep,
+                  progress: Progress | None = None, total: int | None = None,
+                  progress_every: int = PROGRESS_EVERY_FRAMES) -> ReplaySummary:
+    """Run ``frames`` through ``pipeline``; write frames and records to ``log``.
+
+    Parameters
+    ----------
+    frames : iterable of RawFrame
+        In the order to replay (the log's order).
+    pipeline : Pipeline
+        A fresh pipeline of the vehicle.
+    log : McapLog, optional
+        Receives every frame and then the records it produced. Not closed here.
+    bus : can.BusABC, optional
+        Every frame is also sent to it (after pacing), as canplayer does.
+    realtime : bool
+        Pace by the frame clock with ``clock`` [s] and ``sleep`` [s].
+    progress : callable(done, total), optional
+        Called every ``progress_every`` frames and at the end; ``total`` is passed through.
+
+    Returns
+    -------
+    ReplaySummary
+    """
+    step = pipeline.step
+    write_frame = log.write_frame if log is not None else None
+    write_records = log.write_records if log is not None else None
+    pacer = _Pacer(clock, sleep) if realtime else None
+    send = bus.send if bus is not None else None
+    per_type: dict[str, int] = {}
+    n = 0
+    first = last = None
+    next_progress = progress_every if progress is not None else -1
+    wall0 = clock()
+    for frame in frames:
+        if pacer is not None:
+            pacer.wait(frame.t_ns)
+        if send is not None:
+            send(to_can_message(frame))
+        if write_frame is not None:
+            write_frame(frame)
+        records = step(frame)
+        if records:
+            if write_records is not None:
+                write_records(records)
+            else:
+                for r in records:
+                    name = type(r).__name__
+                    per_type[name] = per_type.get(name, 0) + 1
+        n += 1
+        if first is None:
+            first = frame.t_ns
+        last = frame.t_ns
+        if n == next_progress:
+            progress(n, total)
+            next_progress += progress_every
+    wall = clock() - wall0
+    if progress is not None:
+        progress(n, total)
+    duration = (last - first) * 1e-9 if n else 0.0
+    return ReplaySummary(
+        frames=n, records=log.counts if log is not None else per_type, first_t_ns=first,
+        last_t_ns=last, duration_s=duration, wall_s=wall,
+        realtime_factor=duration / wall if wall > 0 else math.inf,
+        sent=n if bus is not None else 0,
+        snapshot=pipeline.snapshot(last) if last is not None else None)
+
+
+def play_to_bus(frames: Iterable[RawFrame], bus, realtime: bool = True, *,
+                clock: Callable[[], float] = time.monotonic,
+                sleep: Callable[[float], None] = time.sleep) -> int:
+    """Send ``frames`` to a python-can bus in order, paced by their timestamps when
+    ``realtime`` (as ``canplayer`` does); returns the number sent."""
+    pacer = _Pacer(clock, sleep) if realtime else None
+    n = 0
+    for frame in frames:
+        if pacer is not None:
+            pacer.wait(frame.t_ns)
+        bus.send(to_can_message(frame))
+        n += 1
+    return n
+
+
+# ------------------------------------------------------------------ the shell
+@dataclass
+class FrameSource:
+    """Frames of a recorded log and what is known about it."""
+
+    path: str
+    kind: str  # "mcap" or "candump"
+    frames: Iterable[RawFrame]
+    total: int | None = None
+    candump_stats: CandumpStats | None = None
+    metadata: dict[str, dict] = field(default_factory=dict)
+
+
+def open_frames(path: str | Path) -> FrameSource:
+    """The raw frames of an MCAP log written by airbrake-diag or of a candump log (told
+    apart by content, not by name).
+
+    Raises
+    ------
+    LogFormatError
+        Unreadable file, an incomplete MCAP, an MCAP without raw frames.
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError as exc:
+        raise LogFormatError(f"cannot read {path}: {exc.strerror}") from exc
+    if head == mcap_log.MAGIC:
+        metadata = mcap_log.read_metadata(path)  # also checks that the file is complete
+        return FrameSource(str(path), "mcap", mcap_log.read_frames(path),
+                           mcap_log.frame_count(path), metadata=metadata)
+    _sniff_candump(path)
+    reader = CandumpReader(path)
+    return FrameSource(str(path), "candump", _checked_candump(reader), None,
+                       candump_stats=reader.stats)
+
+
+def _sniff_candump(path: str | Path, lines: int = 50) -> None:
+    """Raise LogFormatError now (before an output exists) if none of the first non-blank
+    lines is a candump frame."""
+    from itertools import islice
+
+    with open(path, encoding="ascii", errors="replace") as f:
+        head = [line for line in islice(f, 10 * lines) if line.strip()][:lines]
+    if not head:
+        return
+    reasons = []
+    for line in head:
+        try:
+            parse_line(line)
+            return
+        except CandumpLineError as exc:
+            reasons.append(str(exc))
+    raise LogFormatError(f"{path}: not a candump log (none of the first {len(head)} line(s) "
+                         f"is a frame; the first: {reasons[0]})")
+
+
+def _checked_candump(reader: CandumpReader) -> Iterator[RawFrame]:
+    n = 0
+    for frame in reader:
+        n += 1
+        yield frame
+    if n == 0 and reader.stats.skipped:
+        raise LogFormatError(f"{reader.name}: not a candump log ({reader.stats.summary()})")
+
+
+def vehicle_from_metadata(metadata: dict[str, dict], origin: str
+                          ) -> tuple[VehicleConfig, str] | None:
+    """The vehicle a log was recorded with and its DBC text, rebuilt from the log's
+    ``vehicle_config``, ``model_config``, ``dbc`` and ``chamber_types`` metadata; None if
+    they are absent. Its ``path`` and ``dbc_path`` name the log (``LOG#vehicle_config``).
+
+    Raises
+    ------
+    ConfigError
+        The embedded configuration does not load (or names files outside its directory).
+    """
+    try:
+        vehicle_text = metadata["vehicle_config"]["text"]
+        model_text = metadata["model_config"]["text"]
+        dbc_text = metadata["dbc"]["text"]
+    except KeyError:
+        return None
+    try:
+        names = tomllib.loads(vehicle_text)["vehicle"]
+        model_name, dbc_name = str(names["model_config"]), str(names["dbc"])
+    except (tomllib.TOMLDecodeError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{origin}: the embedded vehicle config is unusable ({exc}); "
+                          f"pass --config") from None
+    with tempfile.TemporaryDirectory(prefix="airbrake-diag-vehicle-") as tmp:
+        root = Path(tmp)
+        files = {"vehicle.toml": vehicle_text, model_name: model_text, dbc_name: dbc_text}
+        types = metadata.get("chamber_types", {}).get("text")
+        if types is not None:
+            files["chamber_types.toml"] = types
+        for name, text in files.items():
+            rel = PurePosixPath(name)
+            if rel.is_absolute() or ".." in rel.parts:
+                raise ConfigError(f"{origin}: the embedded vehicle config names {name!r} "
+                                  f"outside its directory; pass --config")
+            target = root / rel
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(text)
+        vehicle = load_vehicle(root / "vehicle.toml")
+        # the temporary files go: the DBC text travels with the vehicle for the new log
+        return dataclasses.replace(vehicle, path=f"{origin}#vehicle_config",
+                                   dbc_path=f"{origin}#dbc"), dbc_text
+
+
+def replay_file(in_path: str | Path, out_path: str | Path | None,
+                vehicle: VehicleConfig | None = None, *, realtime: bool = False, bus=None,
+                progress: Progress | None = None, software_version: str | None = None,
+                clock: Callable[[], float] = time.monotonic,
+                sleep: Callable[[float], None] = time.sleep,
+                compression: str = "zstd") -> tuple[ReplaySummary, FrameSource, VehicleConfig]:
+    """Replay the log ``in_path`` into a new MCAP ``out_path`` (and/or onto ``bus``).
+
+    Without ``vehicle``, an MCAP's embedded vehicle config is used, else the bench default.
+    """
+    if out_path is not None and Path(out_path).exists() and \
+            Path(out_path).resolve() == Path(in_path).resolve():
+        raise LogFormatError(f"{in_path}: the output would overwrite the input")
+    source = open_frames(in_path)
+    dbc_text = None
+    if vehicle is None:
+        embedded = vehicle_from_metadata(source.metadata, str(in_path))
+        if embedded is not None:
+            vehicle, dbc_text = embedded
+        else:
+            vehicle = load_vehicle(None)
+    extra = {"source": "replay", "replayed_from": str(in_path), "input_format": source.kind}
+    log = None
+    if out_path is not None:
+        log = McapLog.open(out_path, vehicle, software_version, extra, compression=compression,
+                           dbc_text=dbc_text)
+    try:
+        summary = replay_frames(source.frames, Pipeline(vehicle), log, bus=bus,
+                                realtime=realtime, clock=clock, sleep=sleep,
+                                progress=progress, total=source.total)
+    finally:
+        if log is not None:
+            log.close()
+    return summary, source, vehicle
+
+
+def derived_messages(path: str | Path, exclude: Iterable[str] = (mcap_log.TOPIC_FRAMES,)
+                     ) -> list[tuple[str, int, bytes]]:
+    """(topic, log_time [ns], data) of every message not on ``exclude``, in file order,
+    read with the mcap package's own reader (independent of this package's scanner)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    skip = set(exclude)
+    try:
+        with open(path, "rb") as f:
+            return [(ch.topic, m.log_time, m.data)
+                    for _, ch, m in make_reader(f).iter_messages(log_time_order=False)
+                    if ch.topic not in skip]
+    except (OSError, McapError, ValueError) as exc:
+        raise LogFormatError(f"{path}: cannot read the MCAP file: {exc}") from exc
+
+
+__all__ = [
+    "FrameSource", "ReplaySummary", "derived_messages", "open_frames", "play_to_bus",
+    "replay_file", "replay_frames", "to_can_message", "vehicle_from_metadata",
+]
