@@ -1,5 +1,8 @@
 """The data that flows through the pipeline: raw frames in, records out.
 
+Records are slots dataclasses, immutable by convention but not frozen: a frozen dataclass
+costs ~1.5 us more per construction, and the replay hot path builds several per frame.
+
 Times are integer nanoseconds (``t_ns``) on the frame clock: the receive timestamp of the bus
 (live) or of the log (replay). Pressures in records are gauge kPa, the external unit, because
 records are what the MCAP log, the stream and the reports show; the model inside works in
@@ -11,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class RawFrame:
     """A CAN frame as received. ``t_ns``: receive timestamp [ns]."""
 
@@ -28,7 +31,7 @@ class RawFrame:
         return len(self.data)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class TreadleSample:
     """Decoded treadle valve inputs: plunger force F_p [N] and displacement x_p [mm]."""
 
@@ -39,7 +42,7 @@ class TreadleSample:
     counter: int | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class PressureSample:
     """A decoded pressure [kPa gauge]. ``kind`` is "chamber" or "supply"; ``chamber_id`` is
     the configured id of a chamber (None for supply)."""
@@ -52,7 +55,7 @@ class PressureSample:
     counter: int | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class ChamberEstimate:
     """The lockstep model against one chamber measurement.
 
@@ -72,7 +75,7 @@ class ChamberEstimate:
     resynced: bool
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class HealthEvent:
     """Something the receive path noticed: ``kind`` is a short code (see
     :data:`airbrake_diag.health.EVENT_KINDS`), ``source`` what it concerns, ``detail`` text."""
@@ -83,7 +86,7 @@ class HealthEvent:
     detail: str
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class HealthSnapshot:
     """Counters and rates once per second of frame time."""
 
