@@ -308,15 +308,19 @@ def _pressure_from_scaled_mass(c, prm):
         pw = p ** inv_g
         v = v_o1 + slope * (p - p_t)
         h = pw * v - c
+        if h == 0.0:
+            return p
         if h > 0.0:
             hi = p
         else:
             lo = p
         p_new = p - h / (pw * v * inv_g / p + pw * slope)
-        if p_new <= lo or p_new >= hi:
-            p_new = 0.5 * (lo + hi)
+        # converged? (tested before the bracket safeguard, which would otherwise bisect away
+        # from a root that the Newton step has already reached)
         if abs(p_new - p) <= 1e-12 * p:
             return p_new
+        if p_new <= lo or p_new >= hi:
+            p_new = 0.5 * (lo + hi)
         p = p_new
     return p
 
