@@ -1,0 +1,175 @@
+"""``airbrake-diag run``: the live daemon on a CAN bus, logging everything to an MCAP file.
+
+Receives the vehicle's frames (SocketCAN in production; python-can's in-process ``virtual``
+bus for tests), runs the lockstep pipeline on each, writes every raw frame and record into
+``--log`` and prints noteworthy events (stale inputs, bus-off, reconnects) to stderr. Stops
+cleanly on SIGTERM or SIGINT (or after ``--duration``): stops receiving, drains the queue,
+finishes the MCAP file and prints a summary. Under systemd (``Type=notify``) it reports
+READY, WATCHDOG and STATUS itself (see ``deploy/airbrake-diag.service``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+from airbrake_diag import __version__
+from airbrake_diag.cli import positive_float
+from airbrake_diag.daemon import SUPPORTED_INTERFACES, Daemon
+from airbrake_diag.errors import AirbrakeDiagError
+from airbrake_diag.vehicle import DEFAULT_VEHICLE, load_vehicle
+
+#: ``{time}`` in ``--log`` becomes the start time in UTC, so that a restart never overwrites.
+TIME_PLACEHOLDER = "{time}"
+DEFAULT_LOG = f"airbrake-{TIME_PLACEHOLDER}.mcap"
+#: The longest a clean stop may take after the threads were told to stop [s].
+STOP_TIMEOUT_S = 60.0
+#: The interpreter's thread switch interval while the daemon runs [s] (default 0.005).
+SWITCH_INTERVAL_S = 0.001
+#: Exit status when the daemon stopped because it could not do its job (the log failed).
+EXIT_FAILURE = 1
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``run`` subcommand."""
+    parser = subparsers.add_parser(
+        "run", help="the live daemon: receive CAN frames, diagnose, log to MCAP",
+        description="Receive the vehicle's CAN frames, run the lockstep model-based "
+                    "diagnostics on each and log every raw frame and output record to an MCAP "
+                    "file. Stops cleanly on SIGTERM/SIGINT (or after --duration) and prints a "
+                    "summary. Bus trouble (interface down or missing) is survived: the bus is "
+                    "reopened with exponential backoff.")
+    parser.add_argument("--config", metavar="VEHICLE.toml",
+                        help=f"vehicle configuration (default: the embedded "
+                             f"configs/{DEFAULT_VEHICLE})")
+    parser.add_argument("--interface", choices=SUPPORTED_INTERFACES,
+                        help="python-can interface (default from the config's [bus]); "
+                             "'virtual' is python-can's in-process bus, for tests")
+    parser.add_argument("--channel", metavar="NAME",
+                        help="CAN channel, e.g. can0 or vcan0 (default from the config)")
+    parser.add_argument("--log", metavar="OUT.mcap", default=DEFAULT_LOG,
+                        help=f"MCAP log to write; {TIME_PLACEHOLDER} becomes the start time "
+                             f"(UTC) (default: {DEFAULT_LOG} in the working directory)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing log file (default: refuse)")
+    parser.add_argument("--duration", metavar="S", type=positive_float,
+                        help="stop by itself after this many seconds (tests, demos)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="print no event lines (errors and the summary still print)")
+    parser.set_defaults(func=run)
+
+
+def log_path(template: str, started: datetime) -> Path:
+    """``template`` with :data:`TIME_PLACEHOLDER` replaced by ``started`` (UTC)."""
+    stamp = started.astimezone(UTC).strftime("%Y%m%dT%H%M%SZ")
+    return Path(template.replace(TIME_PLACEHOLDER, stamp))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the daemon until a signal or ``--duration``; returns the exit status."""
+    vehicle = load_vehicle(args.config)
+    bus = vehicle.bus
+    if args.interface is not None or args.channel is not None:
+        bus = dataclasses.replace(bus, interface=args.interface or bus.interface,
+                                  channel=args.channel or bus.channel)
+        vehicle = dataclasses.replace(vehicle, bus=bus)
+    if bus.interface not in SUPPORTED_INTERFACES:
+        raise AirbrakeDiagError(f"{vehicle.path}: [bus] interface {bus.interface!r} is not "
+                                f"supported; use one of {', '.join(SUPPORTED_INTERFACES)}")
+    from airbrake_diag.io.mcap_log import McapLog  # the mcap package only when logging
+
+    started = datetime.now(UTC)
+    path = log_path(args.log, started)
+    try:
+        stream = open(path, "wb" if args.overwrite else "xb")  # noqa: SIM115 - writer closes
+    except FileExistsError:
+        raise AirbrakeDiagError(f"{path} exists; pass --overwrite or put {TIME_PLACEHOLDER} "
+                                f"in --log") from None
+    except OSError as exc:
+        raise AirbrakeDiagError(f"cannot create {path}: {exc.strerror or exc}") from exc
+
+    metadata = {"interface": bus.interface, "channel": bus.channel,
+                "started_utc": started.isoformat(), "command": " ".join(sys.argv)}
+
+    def open_log() -> McapLog:
+        return McapLog(stream, vehicle, software_version=__version__, extra_metadata=metadata)
+
+    # A thread that wakes from a system call (the receive thread, from select() in recv) waits
+    # for the GIL until the running thread is made to yield: every 5 ms by default, so behind a
+    # busy pipeline it would take one frame per 5 ms. 1 ms bounds that wait.
+    switch_interval_s = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    events = None if args.quiet else sys.stderr
+    daemon = Daemon(vehicle, open_log, events=events)
+    previous = {}
+
+    def on_signal(signum: int, _frame: object) -> None:
+        daemon.request_stop(f"signal {signal.Signals(signum).name}")
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        previous[sig] = signal.signal(sig, on_signal)
+    t0 = time.monotonic()
+    try:
+        if not args.quiet:
+            print(f"airbrake-diag run: {vehicle.name}: {bus.interface}:{bus.channel} -> {path}",
+                  file=sys.stderr, flush=True)
+        daemon.start()
+        deadline = None if args.duration is None else t0 + args.duration
+        while not daemon.stop_requested:
+            if deadline is not None and time.monotonic() >= deadline:
+                daemon.request_stop(f"--duration {args.duration:g} s elapsed")
+                break
+            time.sleep(0.05)
+        finished = daemon.join(STOP_TIMEOUT_S)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        sys.setswitchinterval(switch_interval_s)
+        if (daemon.finished or not daemon.started) and not stream.closed:
+            stream.close()  # McapLog.close() may have closed it already
+    elapsed_s = time.monotonic() - t0
+    for line in summary_lines(daemon, path, elapsed_s):
+        print(line)
+    if not finished:
+        print(f"airbrake-diag run: error: the threads did not stop within {STOP_TIMEOUT_S:g} s",
+              file=sys.stderr)
+        return EXIT_FAILURE
+    if daemon.failure is not None:
+        print(f"airbrake-diag run: error: {daemon.failure}", file=sys.stderr)
+        return EXIT_FAILURE
+    return 0
+
+
+def summary_lines(daemon: Daemon, path: Path, elapsed_s: float) -> list[str]:
+    """The summary printed on exit: frames, drops, residual RMS per chamber, reconnects."""
+    s = daemon.summary()
+    rms = ", ".join(
+        f"{cid} {value:.3f} kPa over {s['estimates'][cid]} estimates" if s["estimates"][cid]
+        else f"{cid} - (no estimates)" for cid, value in s["residual_rms_kpa"].items())
+    lines = [
+        f"airbrake-diag run: stopped ({daemon.stop_reason}) after {elapsed_s:.1f} s",
+        f"  frames: {s['frames_received']} received, {s['frames_dropped']} dropped, "
+        f"{s['frames_processed']} processed, {s['frames_written']} logged to {path} "
+        f"(with {s['records_written']} records)",
+        f"  residual RMS: {rms}",
+        f"  reconnects: {s['reconnects']} (bus errors {s['bus_errors']}, failed opens "
+        f"{s['open_failures']})",
+    ]
+    counters = s["pipeline_counters"]
+    problems = {k: counters[k] for k in ("error_frames", "bus_off", "decode_error",
+                                         "out_of_range", "lost", "out_of_order", "duplicate")
+                if counters.get(k)}
+    if problems or s["pipeline_errors"]:
+        text = ", ".join(f"{k} {v}" for k, v in problems.items())
+        if s["pipeline_errors"]:
+            text += f"{', ' if text else ''}pipeline exceptions {s['pipeline_errors']}"
+        lines.append(f"  bus problems: {text}")
+    if s["latency_p50_us"] is not None:
+        lines.append(f"  latency receive -> record: p50 {s['latency_p50_us']:.0f} us, "
+                     f"p99 {s['latency_p99_us']:.0f} us, max {s['latency_max_us']:.0f} us")
+    return lines

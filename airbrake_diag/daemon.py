@@ -1,0 +1,815 @@
+"""The live daemon: CAN frames in, the lockstep pipeline, every frame and record into a log.
+
+The thin shell around :class:`~airbrake_diag.pipeline.Pipeline`: threads, the bus, the log
+file and systemd live here; the pipeline stays pure (time arrives with the frames, and with
+:meth:`Pipeline.tick` on a quiet bus).
+
+Threads, each owning one thing::
+
+    bus --recv()--> [receive]  --(rx time, RawFrame)-->  frame queue  (bounded: full -> drop)
+                    supervisor: open, recv, on trouble close + back off + reopen
+    frame queue --> [pipeline] step() each frame, tick() on a quiet bus
+                               --(frames + records, batches)--> writer queue (bounded: blocks)
+    writer queue -> [writer]   owns the log (McapLog): writes everything, flush() every 1 s
+                    [monitor]  receive-path health -> sd_notify READY / WATCHDOG / STATUS;
+                               queue-overflow warnings
+    main thread:   signals -> Daemon.request_stop(); waits; prints the summary (CLI)
+
+Inside the daemon the frame queue is the only place a frame can be lost: when the pipeline
+falls behind, the receive thread drops the newest frame and counts it (it never blocks on the
+queue, so the kernel socket does not back up behind a slow model). The writer queue blocks
+instead, so a slow disk backs up into the frame queue, where drops are counted, and everything
+the pipeline saw is in the log. Before the daemon, the kernel drops frames when the socket's
+receive buffer is full (not counted here; the pipeline's ``lost`` counter sees the J1939
+counter jump): the daemon asks for a larger buffer (:data:`SOCKET_RCVBUF_BYTES`).
+
+What the daemon survives, and how (it never dies on bus trouble):
+
+* ``can.CanError`` / ``OSError`` from ``recv`` (interface went away: ENODEV, ENETDOWN, a
+  closed bus) and failures to open (missing interface: Errno 19): the receive thread closes
+  the bus and reopens it with exponential backoff from ``reconnect_initial_s`` up to
+  ``reconnect_max_s``; each is a :class:`HealthEvent` (``bus_error``, ``bus_open_failed``,
+  ``reconnect``) in the log and on stderr;
+* a downed SocketCAN interface makes ``recv`` fail once (ENETDOWN) and then return None like
+  a quiet bus, so on a quiet bus the link state is also read from sysfs once a second; a link
+  that is down counts as a bus error, and a reopen is refused (``bus_open_failed``) until the
+  link is up again (checked on vcan in a VM: down/up and delete/re-add both reconnect);
+* an exception from ``Pipeline.step`` on one frame (a bug, or input nobody foresaw): counted,
+  reported at a bounded rate (``pipeline_error``); the raw frame is still logged;
+* a full frame queue: counted, warned about once a second (``queue_overflow``).
+
+A failure to write the log is not survived: the daemon stops (:attr:`Daemon.failure`) and the
+CLI exits non-zero, so that systemd restarts it into a new file.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import sys
+import threading
+import time
+from array import array
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, TextIO
+
+from airbrake_diag.errors import ConfigError
+from airbrake_diag.pipeline import Pipeline
+from airbrake_diag.records import ChamberEstimate, HealthEvent, RawFrame
+from airbrake_diag.sdnotify import SystemdNotifier, watchdog_period_s
+from airbrake_diag.vehicle import BusConfig, VehicleConfig
+
+#: Interfaces the daemon opens: SocketCAN in production, python-can's in-process ``virtual``
+#: bus in tests. Never ``udp_multicast``: it sends to the LAN.
+SUPPORTED_INTERFACES = ("socketcan", "virtual")
+#: Longest a ``recv`` blocks [s]: how soon the receive thread sees a stop request.
+RECV_TIMEOUT_S = 0.1
+#: On a quiet bus the pipeline is ticked this often [s] so that timeouts fire.
+TICK_PERIOD_S = 0.1
+#: The log is flushed this often [s]: at most this much is lost on kill -9.
+FLUSH_PERIOD_S = 1.0
+#: How often a quiet SocketCAN bus has its link state checked [s].
+LINK_CHECK_PERIOD_S = 1.0
+#: A frame queue that has rejected every frame for this long [s] makes the receive path
+#: unhealthy (no more watchdog pings).
+QUEUE_FULL_UNHEALTHY_S = 2.0
+#: A pipeline thread that has not come round its loop for this long [s] (stuck in a step,
+#: or waiting on a stuck writer) makes the receive path unhealthy.
+PIPELINE_STALL_S = 2.0
+#: Frame-queue overflow is warned about at most this often [s].
+OVERFLOW_WARNING_PERIOD_S = 1.0
+#: STATUS= is refreshed this often [s] (and at every change of health).
+STATUS_PERIOD_S = 5.0
+#: At most this many frames are taken from the queue per batch.
+MAX_BATCH_FRAMES = 512
+#: Batches the writer may lag behind before the pipeline waits for it.
+WRITER_QUEUE_BATCHES = 256
+#: Latencies kept for percentiles: the most recent this many frames.
+LATENCY_WINDOW_FRAMES = 1 << 16
+#: Pipeline exceptions reported at most this often [s] (all are counted).
+PIPELINE_ERROR_REPORT_PERIOD_S = 5.0
+
+#: Health event kinds the daemon itself produces (the pipeline adds its own, such as
+#: ``stale``, ``fresh``, ``bus_off`` and ``error_frame``).
+DAEMON_EVENT_KINDS = {
+    "bus_open": "the bus was opened for the first time",
+    "bus_open_failed": "opening the bus failed; retried with backoff",
+    "bus_error": "recv failed or the link went down; the bus is closed and reopened",
+    "reconnect": "the bus is open again after a bus error",
+    "queue_overflow": "the frame queue was full and frames were dropped",
+    "pipeline_error": "Pipeline.step raised on a frame (counted; the frame is still logged)",
+}
+
+#: Events printed to stderr, with whether they raise or clear a condition.
+NOTEWORTHY = {
+    "stale": "raised", "fresh": "cleared",
+    "bus_off": "raised", "error_frame": "event",
+    "bus_error": "raised", "bus_open_failed": "raised", "reconnect": "cleared",
+    "bus_open": "event", "queue_overflow": "raised", "time_jump_back": "event",
+    "pipeline_error": "raised",
+}
+
+#: Kernel receive buffer asked for on a SocketCAN socket [bytes] (capped by rmem_max).
+SOCKET_RCVBUF_BYTES = 4 << 20
+#: ``IFF_UP`` in /sys/class/net/*/flags (linux/if.h).
+IFF_UP = 0x1
+
+
+class FrameLog(Protocol):
+    """What the writer thread needs of a log (:class:`airbrake_diag.io.mcap_log.McapLog`)."""
+
+    def write_frame(self, frame: RawFrame) -> None: ...
+    def write_records(self, records: list) -> None: ...
+    def flush(self) -> None: ...
+    def close(self) -> None: ...
+
+
+class BusDown(Exception):
+    """The link of the bus is down (raised inside the receive thread, never out of it)."""
+
+
+# ------------------------------------------------------------------ the bus
+def open_bus(bus: BusConfig) -> Any:
+    """A python-can bus for ``bus``, with every argument explicit.
+
+    SocketCAN takes its bitrate from ``ip link`` (not from here); error frames are enabled
+    so that bus-off reaches the pipeline. Raises ``OSError`` (missing interface: Errno 19,
+    no CAN in the kernel: Errno 97) or ``can.CanError``; :class:`ConfigError` for an
+    interface the daemon does not open.
+    """
+    import can  # python-can is imported only where a bus is opened
+
+    if bus.interface == "socketcan":
+        sock_bus = can.Bus(interface="socketcan", channel=bus.channel,
+                           receive_own_messages=False, local_loopback=True, fd=False,
+                           ignore_rx_error_frames=False)
+        _enlarge_receive_buffer(sock_bus)
+        return sock_bus
+    if bus.interface == "virtual":
+        return can.Bus(interface="virtual", channel=bus.channel, receive_own_messages=False)
+    raise ConfigError(f"interface {bus.interface!r} is not supported by the daemon; "
+                      f"use one of {', '.join(SUPPORTED_INTERFACES)}")
+
+
+def _enlarge_receive_buffer(bus: Any) -> None:
+    """Ask for a kernel receive buffer of :data:`SOCKET_RCVBUF_BYTES` on a SocketCAN bus.
+
+    Frames the kernel cannot queue for the socket are lost before the daemon sees them (only
+    the pipeline's ``lost`` counter, from J1939 counter jumps, shows them). The default buffer
+    (``net.core.rmem_default``, about 200 KiB) holds only a few hundred frames, a fraction of a
+    second at full bus load if the receive thread waits for the GIL; the kernel caps the
+    request at ``net.core.rmem_max``, which the deployment may raise."""
+    import socket as socket_module
+
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return
+    try:
+        sock.setsockopt(socket_module.SOL_SOCKET, socket_module.SO_RCVBUF, SOCKET_RCVBUF_BYTES)
+    except OSError:
+        pass  # keep the default buffer: the bus still works
+
+
+def socketcan_link_up(channel: str, sysfs: Path = Path("/sys/class/net")) -> bool | None:
+    """True if the network interface ``channel`` exists and is up, False if it is missing or
+    down, None if its state cannot be read (then the receive path assumes it is up)."""
+    base = sysfs / channel
+    try:
+        flags = int((base / "flags").read_text().strip(), 16)
+    except FileNotFoundError:
+        return False
+    except (OSError, ValueError):
+        return None
+    if not flags & IFF_UP:
+        return False
+    try:
+        # a real controller that went bus-off (no automatic restart) loses its carrier
+        return (base / "operstate").read_text().strip() != "down"
+    except OSError:
+        return True
+
+
+def default_link_check(bus: BusConfig) -> Callable[[], bool | None]:
+    """The link-state check for ``bus``: sysfs for SocketCAN, none for the others."""
+    if bus.interface == "socketcan":
+        return lambda: socketcan_link_up(bus.channel)
+    return lambda: None
+
+
+def message_to_frame(msg: Any, default_channel: str) -> RawFrame:
+    """A python-can Message as a :class:`RawFrame`.
+
+    ``t_ns`` is the message's receive timestamp (the kernel's on SocketCAN) rounded to whole
+    microseconds: a float of epoch seconds resolves only about 0.24 us, so finer digits are
+    noise, and whole microseconds give the same ``t_ns`` as the frame had when it was sent
+    through a bus that keeps timestamps.
+    """
+    channel = msg.channel
+    # positional: a frozen dataclass takes keywords measurably slower, once per frame
+    return RawFrame(round(msg.timestamp * 1e6) * 1000, msg.arbitration_id, bytes(msg.data),
+                    msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame,
+                    default_channel if channel is None or channel == "" else str(channel))
+
+
+def warm_up(vehicle: VehicleConfig, samples: int = 40) -> None:
+    """Run a throwaway pipeline over ``samples`` ms of synthetic frames (rest, then a full
+    application): numba loads, or on a new CPU compiles, the model's kernels now rather than
+    at the first frame from the bus, which would otherwise wait behind them (seconds when
+    nothing is cached)."""
+    pipeline = Pipeline(vehicle)
+    codec = pipeline.codec
+    supply_kpa = 0.5 * sum(vehicle.timing.out_of_range_kpa)
+    for i in range(samples):
+        t_ns = i * 1_000_000
+        force_n = 0.0 if i < samples // 2 else 0.5 * vehicle.timing.max_pedal_force_n
+        plunger_mm = 0.0 if i < samples // 2 else 0.25 * vehicle.timing.max_plunger_mm
+        supply = (codec.encode_air1(supply_kpa, supply_kpa, supply_kpa)
+                  if vehicle.inputs.supply == "air1" else codec.encode_supply(supply_kpa, i % 251))
+        frames = [codec.encode_treadle(force_n, plunger_mm, i % 251), supply]
+        frames += [codec.encode_chamber(0.0, i % 251, c.source_address)
+                   for c in vehicle.chambers]
+        for k, (arbitration_id, data) in enumerate(frames):
+            pipeline.step(RawFrame(t_ns + 10_000 * k, arbitration_id, data))
+
+
+def backoff_delay_s(previous_s: float | None, initial_s: float, max_s: float) -> float:
+    """The next reconnect delay [s]: ``initial_s``, then doubling, at most ``max_s``."""
+    if previous_s is None:
+        return min(initial_s, max_s)
+    return min(previous_s * 2.0, max_s)
+
+
+# ------------------------------------------------------------------ stats
+class LatencyWindow:
+    """Receive-to-record latencies [ns] of the most recent frames, for percentiles."""
+
+    def __init__(self, size: int = LATENCY_WINDOW_FRAMES) -> None:
+        self._values = array("q", bytes(8 * size))
+        self._size = size
+        self.count = 0
+        self.max_ns = 0
+
+    def add(self, latency_ns: int) -> None:
+        self._values[self.count % self._size] = latency_ns
+        self.count += 1
+        if latency_ns > self.max_ns:
+            self.max_ns = latency_ns
+
+    def percentile_us(self, q: float) -> float | None:
+        """The ``q``-th percentile (0..100) [us] of the window; None before any frame."""
+        n = min(self.count, self._size)
+        if n == 0:
+            return None
+        values = sorted(self._values[:n])
+        k = min(n - 1, max(0, math.ceil(q / 100.0 * n) - 1))
+        return values[k] * 1e-3
+
+
+@dataclass
+class DaemonStats:
+    """Counters of the shell (each written by one thread only). Latency is measured in the
+    shell with the monotonic clock: from the return of ``recv`` to the return of
+    ``Pipeline.step`` for that frame."""
+
+    frames_received: int = 0
+    frames_dropped: int = 0
+    frames_processed: int = 0
+    frames_written: int = 0
+    records_written: int = 0
+    ticks: int = 0
+    bus_opens: int = 0
+    open_failures: int = 0
+    bus_errors: int = 0
+    reconnects: int = 0
+    pipeline_errors: int = 0
+    watchdog_pings: int = 0
+    latency: LatencyWindow = field(default_factory=LatencyWindow)
+
+    def as_dict(self) -> dict[str, float | int | None]:
+        out: dict[str, float | int | None] = {
+            k: v for k, v in self.__dict__.items() if isinstance(v, int)}
+        out["latency_p50_us"] = self.latency.percentile_us(50)
+        out["latency_p99_us"] = self.latency.percentile_us(99)
+        out["latency_max_us"] = self.latency.max_ns * 1e-3 if self.latency.count else None
+        return out
+
+
+# ------------------------------------------------------------------ stderr
+class EventPrinter:
+    """Noteworthy events to a text stream, at most ``rate_per_s`` lines a second on average
+    (bursts of ``burst``); what is held back is counted and said with the next line."""
+
+    def __init__(self, stream: TextIO | None, rate_per_s: float = 5.0, burst: int = 20,
+                 prog: str = "airbrake-diag") -> None:
+        self.stream = stream
+        self.rate_per_s = rate_per_s
+        self.burst = burst
+        self.prog = prog
+        self.printed = 0
+        self.suppressed = 0
+        self._tokens = float(burst)
+        self._t_mono = time.monotonic()
+        self._held = 0
+        self._lock = threading.Lock()
+
+    def event(self, ev: HealthEvent) -> None:
+        label = NOTEWORTHY.get(ev.kind)
+        if label is not None:
+            self.line(f"{label} {ev.kind} [{ev.source}] {ev.detail}")
+
+    def line(self, text: str) -> None:
+        if self.stream is None:
+            return
+        with self._lock:
+            now = time.monotonic()
+            self._tokens = min(self.burst, self._tokens + (now - self._t_mono) * self.rate_per_s)
+            self._t_mono = now
+            if self._tokens < 1.0:
+                self._held += 1
+                self.suppressed += 1
+                return
+            self._tokens -= 1.0
+            if self._held:
+                text += f" ({self._held} earlier event line(s) not shown)"
+                self._held = 0
+            try:
+                print(f"{self.prog}: {text}", file=self.stream, flush=True)
+            except (OSError, ValueError):  # stderr closed: keep running, keep logging
+                return
+            self.printed += 1
+
+
+# ------------------------------------------------------------------ the daemon
+_STOP = object()
+
+
+class Daemon:
+    """The live receive path for one vehicle (see the module docstring for the threads).
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig
+        The vehicle; ``vehicle.bus`` says which bus and the queue size and backoff.
+    open_log : callable
+        Returns the :class:`FrameLog` to write to; called in the writer thread, which is
+        the only one to touch the log.
+    bus_factory : callable, optional
+        ``bus_factory(bus_config)`` opens a python-can bus (default :func:`open_bus`).
+    link_check : callable, optional
+        ``link_check()`` -> True/False/None, the link state on a quiet bus (default: sysfs
+        for SocketCAN, nothing otherwise).
+    notifier : SystemdNotifier, optional
+        Default: from ``$NOTIFY_SOCKET`` (a no-op outside systemd).
+    watchdog_s : float, optional
+        systemd's watchdog timeout [s] (default from ``$WATCHDOG_USEC``); pings are sent at
+        half of it while the receive path is healthy.
+    events : text stream, optional
+        Where noteworthy events are printed (default stderr; None: nowhere).
+    """
+
+    def __init__(self, vehicle: VehicleConfig, open_log: Callable[[], FrameLog], *,
+                 bus_factory: Callable[[BusConfig], Any] | None = None,
+                 link_check: Callable[[], bool | None] | None = None,
+                 notifier: SystemdNotifier | None = None,
+                 watchdog_s: float | None = None,
+                 events: TextIO | None | str = "stderr",
+                 queue_frames: int | None = None) -> None:
+        self.vehicle = vehicle
+        self.bus_config = vehicle.bus
+        if bus_factory is None and self.bus_config.interface not in SUPPORTED_INTERFACES:
+            raise ConfigError(f"interface {self.bus_config.interface!r} is not supported by "
+                              f"the daemon; use one of {', '.join(SUPPORTED_INTERFACES)}")
+        self.pipeline = Pipeline(vehicle)
+        self.stats = DaemonStats()
+        self.printer = EventPrinter(sys.stderr if events == "stderr" else events)
+        self.notifier = notifier if notifier is not None else SystemdNotifier()
+        self.watchdog_s = watchdog_s if watchdog_s is not None else watchdog_period_s()
+        self.queue_frames = queue_frames or self.bus_config.receive_queue_frames
+        self.failure: str | None = None
+        self.stop_reason: str | None = None
+        self.bus_open = False
+        self.ready_sent = False
+        self.monitor_iterations = 0
+        #: Model estimates (not resynchronised) per chamber id: the residual RMS is over these.
+        self.estimates: dict[str, int] = {}
+        self._open_log = open_log
+        self._bus_factory = bus_factory or open_bus
+        self._link_check = link_check or default_link_check(self.bus_config)
+        self._frames: queue.Queue = queue.Queue(maxsize=self.queue_frames)
+        self._to_write: queue.Queue = queue.Queue(maxsize=WRITER_QUEUE_BATCHES)
+        self._events: deque[HealthEvent] = deque()
+        self._stop_requested = False
+        self._rx_done = False
+        self._writer_done = False
+        self._full_since_ns: int | None = None
+        self._pipeline_beat_ns = time.monotonic_ns()
+        self._clock_ref: tuple[int, int] | None = None  # (frame t_ns, monotonic ns) of last
+        self._threads: list[threading.Thread] = []
+        self._started = False
+
+    # ------------------------------------------------------------ control
+    def start(self) -> None:
+        """Start the threads (READY=1 follows when the bus is open). Warms the model's
+        compiled kernels first (:func:`warm_up`), so the first frames are not held up."""
+        if self._started:
+            raise RuntimeError("the daemon was already started")
+        self._started = True
+        warm_up(self.vehicle)
+        for name, target in (("airbrake-writer", self._writer_loop),
+                             ("airbrake-pipeline", self._pipeline_loop),
+                             ("airbrake-rx", self._receive_loop),
+                             ("airbrake-monitor", self._monitor_loop)):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            self._threads.append(t)
+            t.start()
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Begin a clean stop: stop receiving, drain the queue, finish the log.
+
+        Safe to call from a signal handler (it only sets a flag that the threads poll at
+        least every :data:`RECV_TIMEOUT_S`)."""
+        if not self._stop_requested:
+            self.stop_reason = reason
+            self._stop_requested = True
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop_requested
+
+    @property
+    def started(self) -> bool:
+        return self._started
+
+    @property
+    def finished(self) -> bool:
+        """True when every thread has ended (the log is closed)."""
+        return self._started and not any(t.is_alive() for t in self._threads)
+
+    def join(self, timeout_s: float | None = None) -> bool:
+        """Wait for the threads to end; True if they all did within ``timeout_s``."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        for t in self._threads:
+            t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        return self.finished
+
+    def stop(self, timeout_s: float | None = 30.0) -> bool:
+        """:meth:`request_stop` and :meth:`join`."""
+        self.request_stop()
+        return self.join(timeout_s)
+
+    def receive_healthy(self) -> bool:
+        """The receive path works: the bus is open, every thread runs, the pipeline thread
+        comes round its loop (not stuck for :data:`PIPELINE_STALL_S`) and the frame queue has
+        not been full and rejecting frames for :data:`QUEUE_FULL_UNHEALTHY_S`."""
+        if not (self.bus_open and self._threads and all(t.is_alive() for t in self._threads)):
+            return False
+        now = time.monotonic_ns()
+        if now - self._pipeline_beat_ns > PIPELINE_STALL_S * 1e9:
+            return False
+        full_since = self._full_since_ns
+        return (full_since is None or not self._frames.full()
+                or now - full_since < QUEUE_FULL_UNHEALTHY_S * 1e9)
+
+    def summary(self) -> dict:
+        """Counters, latency and residual RMS per chamber [kPa] (call after :meth:`join`)."""
+        ref = self._clock_ref
+        snap = self.pipeline.snapshot(ref[0] if ref else 0)
+        return {**self.stats.as_dict(), "residual_rms_kpa": snap.residual_rms_kpa,
+                "estimates": {cid: self.estimates.get(cid, 0) for cid in snap.residual_rms_kpa},
+                "pipeline_counters": snap.counters, "stale": snap.stale,
+                "events_not_printed": self.printer.suppressed}
+
+    # ------------------------------------------------------------ events
+    def _frame_clock_ns(self) -> int:
+        """Now on the frame clock: the last frame's time plus the monotonic time since it was
+        received (the wall clock before any frame). Frames may carry a clock other than this
+        machine's (a replayed log, a bus that keeps the sender's timestamps)."""
+        ref = self._clock_ref
+        if ref is None:
+            return time.time_ns()
+        return ref[0] + (time.monotonic_ns() - ref[1])
+
+    def _emit(self, kind: str, source: str, detail: str) -> None:
+        """A daemon health event: printed now, logged by the pipeline thread."""
+        ev = HealthEvent(self._frame_clock_ns(), kind, source, detail)
+        self._events.append(ev)
+        self.printer.event(ev)
+
+    def _fail(self, what: str, exc: BaseException) -> None:
+        if self.failure is None:
+            self.failure = f"{what}: {_describe(exc)}"
+        self.printer.line(f"error: {what}: {_describe(exc)}")
+        self.request_stop(self.failure)
+
+    # ------------------------------------------------------------ receive thread
+    def _sleep(self, seconds: float) -> None:
+        """Sleep in short slices, returning early on a stop request."""
+        end = time.monotonic() + seconds
+        while not self._stop_requested:
+            left = end - time.monotonic()
+            if left <= 0:
+                return
+            time.sleep(min(left, RECV_TIMEOUT_S))
+
+    def _open(self) -> Any:
+        bus = self._bus_factory(self.bus_config)
+        if self._link_check() is False:
+            _close_bus(bus)
+            raise BusDown(f"{self.bus_config.channel} is down")
+        return bus
+
+    def _receive_loop(self) -> None:
+        """Supervisor: open, receive, on trouble close, back off and reopen; until stopped."""
+        cfg = self.bus_config
+        where = f"{cfg.interface}:{cfg.channel}"
+        delay: float | None = None
+        attempts = 0
+        lost = False  # the bus was open and failed: the next open is a reconnect
+        try:
+            while not self._stop_requested:
+                try:
+                    bus = self._open()
+                except Exception as exc:  # noqa: BLE001 - never die on bus trouble
+                    attempts += 1
+                    self.stats.open_failures += 1
+                    delay = backoff_delay_s(delay, cfg.reconnect_initial_s, cfg.reconnect_max_s)
+                    self._emit("bus_open_failed", where,
+                               f"{_describe(exc)}; attempt {attempts}, retry in {delay:g} s")
+                    self._sleep(delay)
+                    continue
+                self.stats.bus_opens += 1
+                if lost:
+                    self.stats.reconnects += 1
+                    self._emit("reconnect", where,
+                               f"bus open again (reconnect {self.stats.reconnects})")
+                else:
+                    self._emit("bus_open", where, "bus open"
+                               + (f" after {attempts} failed attempt(s)" if attempts else ""))
+                attempts = 0
+                opened_ns = time.monotonic_ns()
+                received_before = self.stats.frames_received
+                self.bus_open = True
+                error: BaseException | None = None
+                try:
+                    self._receive_from(bus)
+                except Exception as exc:  # noqa: BLE001
+                    error = exc
+                finally:
+                    self.bus_open = False
+                    _close_bus(bus)
+                if error is None:  # stop requested
+                    break
+                lost = True
+                self.stats.bus_errors += 1
+                # a bus that worked for a while starts the backoff again from the beginning
+                if (self.stats.frames_received > received_before
+                        or time.monotonic_ns() - opened_ns >= cfg.reconnect_max_s * 1e9):
+                    delay = None
+                delay = backoff_delay_s(delay, cfg.reconnect_initial_s, cfg.reconnect_max_s)
+                self._emit("bus_error", where,
+                           f"{_describe(error)}; bus closed, reopening in {delay:g} s")
+                self._sleep(delay)
+        except BaseException as exc:  # a bug in the shell itself: stop cleanly, say why
+            self._fail("receive thread", exc)
+        finally:
+            self.bus_open = False
+            self._rx_done = True
+
+    def _receive_from(self, bus: Any) -> None:
+        """Receive until a stop request (returns) or bus trouble (raises)."""
+        recv = bus.recv
+        put = self._frames.put_nowait
+        stats = self.stats
+        channel = self.bus_config.channel
+        monotonic_ns = time.monotonic_ns
+        next_link_check = monotonic_ns() + int(LINK_CHECK_PERIOD_S * 1e9)
+        while not self._stop_requested:
+            msg = recv(RECV_TIMEOUT_S)
+            now = monotonic_ns()
+            if msg is None:
+                if now >= next_link_check:
+                    next_link_check = now + int(LINK_CHECK_PERIOD_S * 1e9)
+                    if self._link_check() is False:
+                        raise BusDown(f"{channel} went down")
+                continue
+            stats.frames_received += 1
+            try:
+                put((now, message_to_frame(msg, channel)))
+            except queue.Full:
+                stats.frames_dropped += 1
+                if self._full_since_ns is None:
+                    self._full_since_ns = now
+            else:
+                self._full_since_ns = None
+
+    # ------------------------------------------------------------ pipeline thread
+    def _pipeline_loop(self) -> None:
+        frames = self._frames
+        step = self.pipeline.step
+        stats = self.stats
+        latency = stats.latency
+        monotonic_ns = time.monotonic_ns
+        tick_ns = int(TICK_PERIOD_S * 1e9)
+        last_frame_mono = last_tick_mono = monotonic_ns()
+        last_error_report = -math.inf
+        try:
+            while True:
+                self._pipeline_beat_ns = monotonic_ns()
+                batch: list = []
+                try:
+                    items = [frames.get(timeout=TICK_PERIOD_S)]
+                except queue.Empty:
+                    items = []
+                    finished = self._rx_done and frames.empty()
+                else:
+                    finished = False
+                    for _ in range(MAX_BATCH_FRAMES - 1):
+                        try:
+                            items.append(frames.get_nowait())
+                        except queue.Empty:
+                            break
+                # events happened before the frames now taken were received
+                while self._events:
+                    batch.append([self._events.popleft()])
+                for rx_ns, frame in items:
+                    try:
+                        records = step(frame)
+                    except Exception as exc:  # noqa: BLE001 - one bad frame must not stop us
+                        records = []
+                        stats.pipeline_errors += 1
+                        if time.monotonic() - last_error_report >= PIPELINE_ERROR_REPORT_PERIOD_S:
+                            last_error_report = time.monotonic()
+                            self._emit("pipeline_error", "pipeline",
+                                       f"{_describe(exc)} on frame 0x{frame.arbitration_id:X}"
+                                       f" ({stats.pipeline_errors} so far)")
+                    latency.add(monotonic_ns() - rx_ns)
+                    batch.append(frame)
+                    if records:
+                        batch.append(records)
+                        self._print_noteworthy(records)
+                if items:
+                    stats.frames_processed += len(items)
+                    rx_ns, frame = items[-1]
+                    self._clock_ref = (frame.t_ns, rx_ns)
+                    last_frame_mono = last_tick_mono = monotonic_ns()
+                elif self._clock_ref is not None:
+                    now = monotonic_ns()
+                    if now - last_frame_mono >= tick_ns and now - last_tick_mono >= tick_ns:
+                        last_tick_mono = now
+                        stats.ticks += 1
+                        records = self.pipeline.tick(self._frame_clock_ns())
+                        if records:
+                            batch.append(records)
+                            self._print_noteworthy(records)
+                if batch:
+                    self._to_writer(batch)
+                if finished:
+                    break
+        except BaseException as exc:
+            self._fail("pipeline thread", exc)
+        finally:
+            self._to_writer(_STOP)
+
+    def _print_noteworthy(self, records: list) -> None:
+        """Print the noteworthy events among ``records``; count the model estimates."""
+        for r in records:
+            kind = type(r)
+            if kind is ChamberEstimate:
+                if not r.resynced:
+                    self.estimates[r.chamber_id] = self.estimates.get(r.chamber_id, 0) + 1
+            elif kind is HealthEvent and r.kind in NOTEWORTHY:
+                self.printer.event(r)
+
+    def _to_writer(self, batch: Any) -> None:
+        """Hand a batch to the writer, waiting while it is behind (unless it has ended)."""
+        while True:
+            try:
+                self._to_write.put(batch, timeout=0.5)
+                return
+            except queue.Full:
+                if self._writer_done:
+                    return
+
+    # ------------------------------------------------------------ writer thread
+    def _writer_loop(self) -> None:
+        get = self._to_write.get
+        stats = self.stats
+        log: FrameLog | None = None
+        try:
+            log = self._open_log()
+            next_flush = time.monotonic() + FLUSH_PERIOD_S
+            while True:
+                try:
+                    batch = get(timeout=max(0.0, next_flush - time.monotonic()))
+                except queue.Empty:
+                    batch = None
+                if batch is _STOP:
+                    break
+                if batch:
+                    for item in batch:
+                        if type(item) is RawFrame:
+                            log.write_frame(item)
+                            stats.frames_written += 1
+                        else:
+                            log.write_records(item)
+                            stats.records_written += len(item)
+                if time.monotonic() >= next_flush:
+                    log.flush()
+                    next_flush = time.monotonic() + FLUSH_PERIOD_S
+            closing, log = log, None
+            closing.close()
+        except BaseException as exc:
+            self._fail("writing the log", exc)
+            if log is not None:
+                try:
+                    log.close()
+                except Exception:  # noqa: BLE001 - already failing; the first error counts
+                    pass
+        finally:
+            self._writer_done = True
+            # the pipeline may still hand over batches: take them so that it never waits
+            while True:
+                try:
+                    self._to_write.get_nowait()
+                except queue.Empty:
+                    break
+
+    # ------------------------------------------------------------ monitor thread
+    def _status_text(self, healthy: bool) -> str:
+        s = self.stats
+        cfg = self.bus_config
+        if healthy:
+            state = "receiving"
+        elif not self.bus_open:
+            state = "bus closed, reconnecting"
+        elif time.monotonic_ns() - self._pipeline_beat_ns > PIPELINE_STALL_S * 1e9:
+            state = "pipeline stalled"
+        elif self._full_since_ns is not None and self._frames.full():
+            state = "frame queue full (pipeline behind)"
+        else:
+            state = "degraded (a thread has ended)"
+        return (f"{state} on {cfg.interface}:{cfg.channel}: {s.frames_received} frames, "
+                f"{s.frames_dropped} dropped, {s.reconnects} reconnects")
+
+    def _monitor_loop(self) -> None:
+        notifier = self.notifier
+        watchdog_s = self.watchdog_s
+        period_s = 0.25 if watchdog_s is None else max(0.005, min(0.25, watchdog_s / 4.0))
+        next_ping = 0.0
+        next_status = time.monotonic() + STATUS_PERIOD_S
+        next_overflow = time.monotonic() + OVERFLOW_WARNING_PERIOD_S
+        dropped_seen = 0
+        was_healthy: bool | None = None
+        try:
+            while not self._stop_requested:
+                now = time.monotonic()
+                healthy = self.receive_healthy()
+                if healthy and not self.ready_sent:
+                    self.ready_sent = True
+                    notifier.ready(self._status_text(True))
+                    was_healthy = True
+                    next_status = now + STATUS_PERIOD_S
+                elif self.ready_sent and (healthy != was_healthy or now >= next_status):
+                    notifier.status(self._status_text(healthy))
+                    was_healthy = healthy
+                    next_status = now + STATUS_PERIOD_S
+                if healthy and watchdog_s is not None and now >= next_ping:
+                    if notifier.watchdog():
+                        self.stats.watchdog_pings += 1
+                    next_ping = now + watchdog_s / 2.0
+                if now >= next_overflow:
+                    next_overflow = now + OVERFLOW_WARNING_PERIOD_S
+                    dropped = self.stats.frames_dropped
+                    if dropped > dropped_seen:
+                        self._emit("queue_overflow", "frame_queue",
+                                   f"{dropped - dropped_seen} frame(s) dropped "
+                                   f"(queue of {self.queue_frames} full; {dropped} in all)")
+                        dropped_seen = dropped
+                self.monitor_iterations += 1
+                time.sleep(period_s)
+            notifier.stopping(f"stopping ({self.stop_reason}): draining "
+                              f"{self._frames.qsize()} queued frames")
+        except BaseException as exc:
+            self._fail("monitor thread", exc)
+
+
+def _close_bus(bus: Any) -> None:
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 - closing a broken bus may fail too; it is gone anyway
+        pass
+
+
+def _describe(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+__all__ = [
+    "DAEMON_EVENT_KINDS", "Daemon", "DaemonStats", "EventPrinter", "FrameLog", "LatencyWindow",
+    "NOTEWORTHY", "SUPPORTED_INTERFACES", "backoff_delay_s", "default_link_check",
+    "message_to_frame", "open_bus", "socketcan_link_up", "warm_up",
+]
