@@ -246,20 +246,20 @@ def test_dt_override_and_secondary_circuit(tmp_path):
 
 
 # ------------------------------------------------------------------ demo, version
-def test_demo_writes_csvs_and_plots(tmp_path, capsys):
+def test_demo_runs_the_daemon_on_recorded_logs(tmp_path, capsys):
+    """The demo: the daemon on a virtual bus sees every frame of two committed logs, the
+    healthy one explained by the fault-free model and the faulty one not."""
+    from airbrake_diag.io.mcap_log import frame_count
+
     out_dir = tmp_path / "demo"
-    code, stdout, err = _run(["demo", "--out-dir", out_dir], capsys)
+    code, stdout, err = _run(["demo", "--out-dir", out_dir, "--fast"], capsys)
     assert code == 0, err
-    for name in ("apply_exhaust_90", "snap_100"):
-        assert (out_dir / f"{name}.png").stat().st_size > 20_000
-        assert (out_dir / f"{name}_inputs.csv").is_file()
-        table = _table(out_dir / f"{name}.csv")
-        assert list(table)[:4] == OUTPUT_HEADER
-    assert "snap_100" in stdout and "within the FMVSS 121 0.45 s" in stdout
-    assert "95->5 psig" in stdout
-    assert str(out_dir.resolve()) in stdout
-    pngs = sorted(p.name for p in out_dir.glob("*.png"))
-    assert len(pngs) >= 3 and all(f"{p}" in stdout for p in pngs)
+    assert "frames dropped: 0" in stdout
+    assert frame_count(out_dir / "daemon.mcap") == 2 * 9003
+    lines = {ln.split(":")[0].strip(): ln for ln in stdout.splitlines() if ".mcap:" in ln}
+    assert "explained by the healthy model" in lines["fault_free_90.mcap"]
+    assert "NOT explained" in lines["pushrod_50mm.mcap"]
+    assert (out_dir / "apply_exhaust_90.png").stat().st_size > 20_000
 
 
 def test_version_in_process(capsys):

@@ -1,100 +1,165 @@
 """``airbrake-diag demo``: the main job on the embedded default, no hardware needed.
 
-Until the diagnostics daemon exists, the demo runs the simulator on built-in scenarios (the
-thesis figures and an FMVSS 121 snap application, healthy and with the two defects the
-diagnostics must find), writes inputs, outputs and a plot of each run into ``--out-dir`` and
-prints the FMVSS-style timings it sees.
+The live daemon (the same threads as ``airbrake-diag run``) listens on python-can's in-process
+virtual bus with the embedded bench vehicle; the demo plays two committed logs onto that bus
+in real time, a healthy brake and then one with its push rod out of adjustment, stops the
+daemon as SIGTERM would, and prints what the daemon saw: frames, drops, latency, and how well
+the fault-free model explains each log. It also renders the simulator's thesis-figure plot.
 """
 
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
 from pathlib import Path
 
-from airbrake_diag.cli import add_model_arguments, load_model_params, run_model, summary_lines
+from airbrake_diag import __version__
 from airbrake_diag.errors import AirbrakeDiagError
-from airbrake_diag.io import write_inputs_csv, write_outputs_csv
-from airbrake_diag.sim import faults
-from airbrake_diag.sim.scenarios import SCENARIOS, build_scenario
 
 DEFAULT_OUT_DIR = "demo_out"
-#: Sample rate of the demo's scenarios [Hz].
-RATE_HZ = 1000.0
-
-
-@dataclass(frozen=True)
-class DemoRun:
-    """One run of the demo: a built-in scenario on a plant with ``faults``."""
-
-    label: str
-    scenario: str
-    faults: faults.FaultSpec = faults.FaultSpec()
-
-
-#: The runs, in order. The faulty ones repeat the snap application so that the timings compare.
-DEMO_RUNS = (
-    DemoRun("apply_exhaust_90", "apply_exhaust_90"),
-    DemoRun("periodic_70", "periodic_70"),
-    DemoRun("snap_100", "snap_100"),
-    # 2 in at shoe contact: past the 1 3/4 in readjustment limit of a Type-20 (CVSA).
-    DemoRun("snap_100_pushrod_51mm", "snap_100",
-            faults.FaultSpec(pushrod_contact_stroke_m=0.0508)),
-    # 2 mm^2: a split hose, far worse than the CDL limit, so that 3 s show it.
-    DemoRun("snap_100_leak_2mm2", "snap_100", faults.FaultSpec(leak_area_m2=2e-6)),
+REPO_LOGS = Path(__file__).resolve().parents[2] / "replay_logs"
+#: (log, what it holds), played in this order.
+DEMO_LOGS = (
+    ("fault_free_90.mcap", "healthy brake, apply and release at 90 psig"),
+    ("pushrod_50mm.mcap", "push rod out of adjustment: 50.8 mm stroke at shoe contact"),
 )
+GAP_S = 0.5
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``demo`` subcommand."""
-    names = ", ".join(dict.fromkeys(r.scenario for r in DEMO_RUNS))
     parser = subparsers.add_parser(
-        "demo", help="simulate the built-in scenarios, write CSVs and plots",
-        description=f"Simulate built-in scenarios ({names}; the snap also with a push rod out "
-                    "of adjustment and with a leak), write their inputs, outputs and plots "
-                    "into a folder and print the FMVSS 121 style timings.")
+        "demo", help="run the daemon on a virtual bus fed by recorded logs",
+        description="Start the live daemon on python-can's virtual bus with the embedded bench "
+                    "vehicle, play committed logs from replay_logs/ onto it in real time, stop "
+                    "it and print what it saw; also plot a simulated thesis figure.")
     parser.add_argument("--out-dir", metavar="DIR", default=DEFAULT_OUT_DIR,
-                        help=f"folder for the files, created if needed (default: "
-                             f"{DEFAULT_OUT_DIR})")
-    parser.add_argument("--no-plots", action="store_true", help="write the CSV files only")
-    add_model_arguments(parser)
+                        help=f"folder for the MCAP log and the plot (default: {DEFAULT_OUT_DIR})")
+    parser.add_argument("--logs-dir", metavar="DIR", default=str(REPO_LOGS),
+                        help="where the recorded logs are (default: the repository's replay_logs)")
+    parser.add_argument("--fast", action="store_true",
+                        help="play the logs as fast as possible instead of in real time")
+    parser.add_argument("--no-plots", action="store_true", help="skip the simulator plot")
     parser.set_defaults(func=run)
+
+
+def _rms(values: list[float]) -> float:
+    return math.sqrt(sum(v * v for v in values) / len(values)) if values else float("nan")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``demo``; returns the exit status."""
+    import can
+
+    from airbrake_diag.daemon import Daemon
+    from airbrake_diag.io.mcap_log import McapLog, iter_messages
+    from airbrake_diag.replay import open_frames, play_to_bus
+    from airbrake_diag.vehicle import load_vehicle
+
     out_dir = Path(args.out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise AirbrakeDiagError(f"cannot create {out_dir}: {exc.strerror or exc}") from exc
-    nominal = load_model_params(args)
-    if not args.no_plots:
-        from airbrake_diag.plot import plot_run  # matplotlib only when plotting
+    logs = [(Path(args.logs_dir) / name, text) for name, text in DEMO_LOGS]
+    for path, _ in logs:
+        if not path.is_file():
+            raise AirbrakeDiagError(f"recorded log {path} is missing (see replay_logs/README.md)")
 
-    print(f"airbrake-diag demo: {len(DEMO_RUNS)} simulated runs at {RATE_HZ:g} Hz, "
-          f"dt = {nominal.numerics.dt_s:g} s, supply {nominal.supply.mode}")
-    written: list[Path] = []
-    for run_spec in DEMO_RUNS:
-        inputs = build_scenario(run_spec.scenario, nominal, RATE_HZ)
-        plant = faults.apply_to_params(nominal, run_spec.faults)
-        inputs = faults.apply_to_inputs(inputs, nominal, run_spec.faults)
-        result = run_model(plant, inputs)
-        description = SCENARIOS[run_spec.scenario].description
-        fault_text = faults.describe(run_spec.faults)
-        print()
-        print(f"{run_spec.label}: {description}; {fault_text}")
-        for line in summary_lines(run_spec.label, inputs, result, plant)[1:]:
-            print(line)
-        files = [out_dir / f"{run_spec.label}_inputs.csv", out_dir / f"{run_spec.label}.csv"]
-        write_inputs_csv(files[0], inputs, nominal.flow.p_atm_pa)
-        write_outputs_csv(files[1], result, plant.flow.p_atm_pa, extra_columns=True)
-        if not args.no_plots:
-            files.append(out_dir / f"{run_spec.label}.png")
-            plot_run(files[2], inputs, result, plant,
-                     f"{run_spec.label}: {description} ({fault_text})")
-        written += files
-        print("  files: " + ", ".join(f.name for f in files))
-    print()
-    print(f"wrote {len(written)} files into {out_dir.resolve()}")
+    channel = f"airbrake-demo-{os.getpid()}"
+    vehicle = load_vehicle()
+    vehicle = dataclasses.replace(
+        vehicle, bus=dataclasses.replace(vehicle.bus, interface="virtual", channel=channel))
+    log_path = out_dir / "daemon.mcap"
+    stream = open(log_path, "wb")  # noqa: SIM115 - the daemon's writer closes it
+    daemon = Daemon(vehicle, lambda: McapLog(stream, vehicle, software_version=__version__),
+                    events=sys.stdout)
+    print(f"airbrake-diag demo: daemon on virtual bus {channel!r}, vehicle {vehicle.name!r}, "
+          f"log {log_path}")
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(0.001)
+    windows: list[tuple[str, float, float]] = []
+    try:
+        daemon.start()
+        deadline = time.monotonic() + 30.0
+        while not daemon.bus_open and time.monotonic() < deadline:
+            time.sleep(0.01)
+        # The recorded timestamps travel with the frames (as from a logger's hardware clock),
+        # each log shifted to follow the previous one, so that pacing jitter of this process
+        # does not become timing error of the model's inputs.
+        sender = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        next_start_ns = None
+        try:
+            for path, text in logs:
+                frames = list(open_frames(path).frames)
+                shift = 0 if next_start_ns is None else next_start_ns - frames[0].t_ns
+                frames = [dataclasses.replace(f, t_ns=f.t_ns + shift) for f in frames]
+                print(f"\nplaying {path.name} ({text}) onto the bus"
+                      f"{'' if args.fast else ' in real time'} ...", flush=True)
+                n = play_to_bus(frames, sender, realtime=not args.fast)
+                windows.append((path.name, frames[0].t_ns * 1e-9, frames[-1].t_ns * 1e-9))
+                next_start_ns = frames[-1].t_ns + int(GAP_S * 1e9)
+                print(f"  sent {n} frames", flush=True)
+        finally:
+            sender.shutdown()
+        time.sleep(0.2)
+        daemon.request_stop("demo finished")
+        daemon.join(30.0)
+    finally:
+        sys.setswitchinterval(switch)
+        if not stream.closed and (daemon.finished or not daemon.started):
+            stream.close()
+    summary = daemon.summary()
+    stats = summary.get("stats", summary)
+    print("\nwhat the daemon saw:")
+    for key in ("frames_received", "frames_dropped", "frames_processed"):
+        if key in stats:
+            print(f"  {key.replace('_', ' ')}: {stats[key]}")
+    for key in ("latency_p50_us", "latency_p99_us"):
+        if stats.get(key) is not None:
+            print(f"  {key.replace('_us', '').replace('_', ' ')}: {stats[key] / 1000:.2f} ms")
+    # the fault-free model against each log, from the daemon's own MCAP
+    per_window: dict[str, list[float]] = {name: [] for name, _, _ in windows}
+    for msg in iter_messages(log_path, topics=["/chamber/front_left"]):
+        t = msg.log_time_ns * 1e-9
+        for name, start, end in windows:
+            if start <= t <= end:
+                rec = json.loads(msg.data)
+                if not rec.get("resynced"):
+                    per_window[name].append(rec["residual_kpa"])
+    print("\nthe fault-free thesis model against each log (residual = measured - model):")
+    for (name, text), (_, _, _) in zip(DEMO_LOGS, windows, strict=False):
+        res = per_window.get(name, [])
+        if not res:
+            print(f"  {name}: no estimates")
+            continue
+        worst = max(res, key=abs)
+        verdict = ("explained by the healthy model" if _rms(res) < 2.0
+                   else "NOT explained by the healthy model: a fault")
+        print(f"  {name}: {len(res)} estimates, residual RMS {_rms(res):.2f} kPa, "
+              f"worst {worst:+.1f} kPa -> {verdict}")
+    if not args.no_plots:
+        from airbrake_diag.model import BrakeModel, load_params
+        from airbrake_diag.plot import plot_run
+        from airbrake_diag.sim.scenarios import SCENARIOS, build_scenario
+
+        params = load_params()
+        inputs = build_scenario("apply_exhaust_90", params)
+        model = BrakeModel(params, supply_pa=inputs.supply_pa[0])
+        result = model.run_series(inputs.t_s, inputs.pedal_force_n, inputs.plunger_m,
+                                  inputs.supply_pa)
+        png = out_dir / "apply_exhaust_90.png"
+        plot_run(png, inputs, result, params,
+                 f"apply_exhaust_90: {SCENARIOS['apply_exhaust_90'].description}")
+        print(f"\nsimulator plot: {png}")
+    print(f"daemon log: {log_path} (replay it: airbrake-diag replay {log_path} --out "
+          f"{out_dir / 'replayed.mcap'})")
+    if daemon.failure is not None:
+        print(f"airbrake-diag demo: error: {daemon.failure}", file=sys.stderr)
+        return 1
     return 0
