@@ -24,7 +24,11 @@ class ValvePhase(IntEnum):
 
     @property
     def label(self) -> str:
-        return self.name.lower()
+        return _LABELS[self]
+
+
+_PHASES = {int(p): p for p in ValvePhase}
+_LABELS = {p: p.name.lower() for p in ValvePhase}
 
 
 @dataclass(frozen=True)
@@ -221,6 +225,7 @@ class BrakeModel:
         if self.params.secondary.enabled:
             self._state[kernel.S_PHASE2] = kernel._phase(x_sv, x_rpe)
         # flows at the current state, so that mass_flow_kg_s is meaningful before a step
+        kernel.end_of_step_readouts(self._state[kernel.S_PB], self._prm, self._diag)
         kernel.mass_flows(self._state[kernel.S_PB], self._state[kernel.S_PSD],
                            self._state[kernel.S_PRES], self._f_p, self._x_p, self._p_supply,
                            self._state[kernel.S_XPE], self._state[kernel.S_COMP], self._prm,
@@ -245,25 +250,21 @@ class BrakeModel:
     @property
     def pushrod_m(self) -> float:
         """Push-rod stroke x_b [m], (4.58)."""
-        c = self.params.chamber
-        return float(kernel.pushrod_stroke(self.chamber_pa, self._p_atm, c.a_b_m2, c.f_kbi_n,
-                                           c.k_b_n_per_m, c.x_bmax_m))
+        return float(self._diag[kernel.D_XB])
 
     @property
     def chamber_phase(self) -> int:
         """Chamber volume phase of (4.55): 1 before push-out, 2 stroking, 3 at shoe contact."""
-        c = self.params.chamber
-        return int(kernel.chamber_phase(self.chamber_pa, self._p_atm, c.a_b_m2, c.f_kbi_n,
-                                        c.k_b_n_per_m, c.x_bmax_m))
+        return int(self._diag[kernel.D_CPHASE])
 
     @property
     def valve_phase(self) -> ValvePhase:
         """Primary valve phase at the end of the last step."""
-        return ValvePhase(int(self._state[kernel.S_PHASE]))
+        return _PHASES[int(self._state[kernel.S_PHASE])]
 
     @property
     def secondary_valve_phase(self) -> ValvePhase:
-        return ValvePhase(int(self._state[kernel.S_PHASE2]))
+        return _PHASES[int(self._state[kernel.S_PHASE2])]
 
     @property
     def inlet_opening_m(self) -> float:

@@ -94,9 +94,12 @@ DIAG_NAMES = (
     "mdot_sec_leak_kg_s",
     "relay_contact_n",        # F_reacn^p2, (4.15)/(4.20)
     "mdot_reservoir_kg_s",    # net mass flow into the reservoir
+    "pushrod_m",              # push-rod stroke at the end of the step, (4.58)
+    "chamber_phase",          # volume phase at the end of the step, (4.55)
 )
 N_DIAG = len(DIAG_NAMES)
-(D_MIN, D_MEX, D_MLEAK, D_XIN, D_XEX, D_MIN2, D_MEX2, D_MLEAK2, D_FR, D_MRES) = range(N_DIAG)
+(D_MIN, D_MEX, D_MLEAK, D_XIN, D_XEX, D_MIN2, D_MEX2, D_MLEAK2, D_FR, D_MRES, D_XB,
+ D_CPHASE) = range(N_DIAG)
 
 PHASE_HOLD, PHASE_APPLY, PHASE_EXHAUST = 0, 1, 2
 
@@ -392,6 +395,14 @@ def _clamp(x, lo, hi):
 
 
 @_jit
+def end_of_step_readouts(p_b, prm, diag):
+    """Push-rod stroke (4.58) and volume phase (4.55) at pressure ``p_b`` into ``diag``."""
+    diag[D_XB] = pushrod_stroke(p_b, prm[P_ATM], prm[A_B], prm[F_KBI], prm[K_B], prm[X_BMAX])
+    diag[D_CPHASE] = chamber_phase(p_b, prm[P_ATM], prm[A_B], prm[F_KBI], prm[K_B],
+                                   prm[X_BMAX])
+
+
+@_jit
 def _thermo_reference(exhausting, p_s, prm):
     """Stagnation state (P_o, T_o) of (4.65) for the phase: atmosphere while exhausting."""
     if exhausting:
@@ -492,6 +503,7 @@ def rk4_step(state, f_p, x_p, p_supply_in, dt, prm, diag, scratch):
     state[S_PB] = p_b
     state[S_PSD] = p_sd
     state[S_PRES] = p_r
+    end_of_step_readouts(p_b, prm, diag)
     # discrete states, from the end-of-step pressures
     p_s = p_r if res else p_supply_in
     x_pv, x_ppe, x_sv, x_rpe, _f_r = treadle_valve(p_b, p_sd, p_s, f_p, x_p, x_pe, prm)
