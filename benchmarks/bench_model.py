@@ -125,6 +125,14 @@ from scipy.integrate import solve_ivp
 from airbrake_diag.model import BrakeModel, ModelParams, kernel, load_params
 from airbrake_diag.sim.scenarios import InputSeries, build_scenario
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchcore import (  # noqa: E402 - the benchmarks folder is not a package
+    _jsonable,
+    _verdict,
+    pin_to_one_core,
+    restore_affinity,
+)
+
 #: Target: milliseconds per simulated second (10,000 RK4 steps at dt = 1e-4 s).
 TARGET_MS_PER_SIM_S = 20.0
 #: Target: solve_ivp time over ours, at the same accuracy.
@@ -145,51 +153,6 @@ RTOL_MAX = 1e-3
 
 
 # --------------------------------------------------------------------------------- utilities
-def _core_busy_ticks(cores: set[int]) -> dict[int, tuple[int, int]]:
-    """(busy, total) jiffies per core from /proc/stat."""
-    out = {}
-    with open("/proc/stat") as fh:
-        for line in fh:
-            name, *vals = line.split()
-            if name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in cores:
-                v = [int(x) for x in vals]
-                idle = v[3] + (v[4] if len(v) > 4 else 0)
-                out[int(name[3:])] = (sum(v) - idle, sum(v))
-    return out
-
-
-def idlest_core(cores: set[int], sample_s: float = 0.3) -> int:
-    """The core with the least busy time over ``sample_s`` (the highest one if unknown)."""
-    try:
-        a = _core_busy_ticks(cores)
-        time.sleep(sample_s)
-        b = _core_busy_ticks(cores)
-        load = {c: (b[c][0] - a[c][0]) / max(1, b[c][1] - a[c][1]) for c in cores if c in a}
-        return min(sorted(load, reverse=True), key=lambda c: load[c])
-    except (OSError, KeyError, ValueError):
-        return max(cores)
-
-
-def pin_to_one_core(cpu: int | None = None) -> tuple[int | None, set[int] | None]:
-    """Pin this process to one core; returns (the core, the previous affinity) or (None, None)."""
-    try:
-        before = os.sched_getaffinity(0)
-    except (AttributeError, OSError):
-        return None, None
-    core = (idlest_core(before) if len(before) > 1 else min(before)) if cpu is None else cpu
-    try:
-        os.sched_setaffinity(0, {core})
-    except OSError:
-        return None, None
-    return core, before
-
-
-def restore_affinity(before: set[int] | None) -> None:
-    if before:
-        try:
-            os.sched_setaffinity(0, before)
-        except OSError:
-            pass
 
 
 def window(inputs: InputSeries, duration_s: float | None) -> InputSeries:
@@ -700,6 +663,7 @@ import json, time
 t0 = time.perf_counter()
 from airbrake_diag.model import BrakeModel, load_params
 from airbrake_diag.sim.scenarios import build_scenario
+
 t1 = time.perf_counter()
 p = load_params()
 s = build_scenario("snap_100", p)
@@ -728,8 +692,6 @@ def cold_jit(timeout_s: float = 300.0) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------- the run
-def _verdict(ok: bool) -> str:
-    return "PASS" if ok else "MISS"
 
 
 def _parse_windows(text: str) -> list[tuple[str, float]]:
@@ -1005,20 +967,6 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
     finally:
         restore_affinity(before)
     return report
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def main(argv: Sequence[str] | None = None) -> int:
