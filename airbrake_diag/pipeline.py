@@ -47,6 +47,24 @@ SNAPSHOT_PERIOD_NS = 1_000_000_000
 #: CAN error class bit for bus-off in SocketCAN error frames (linux/can/error.h CAN_ERR_BUSOFF).
 CAN_ERR_BUSOFF = 0x40
 
+#: Health event kinds the pipeline emits (the daemon adds its own: daemon.DAEMON_EVENT_KINDS).
+PIPELINE_EVENT_KINDS = {
+    "stale": "a source sent no frame for timeout_periods nominal periods",
+    "fresh": "a stale source sends again",
+    "resync": "a model was reset to the measurement (after stale inputs or a clock jump)",
+    "out_of_order": "a frame older than the last one of its source (not used)",
+    "duplicate": "the same counter and data again (not used)",
+    "lost": "a counter jump: frames missing",
+    "out_of_range": "a decoded value outside its plausible range (not used)",
+    "not_available": "a J1939 not-available or error value (not used)",
+    "unknown_source": "one of our PGNs from an unconfigured source address",
+    "short_frame": "fewer data bytes than the message needs",
+    "decode_error": "the DBC could not decode the frame",
+    "time_jump_back": "the frame clock went back more than BACKWARD_JUMP_S",
+    "error_frame": "a CAN error frame",
+    "bus_off": "the controller went bus-off",
+}
+
 COUNTERS = (
     "frames", "frames_other", "treadle", "chamber", "supply", "error_frames", "bus_off",
     "short_frame", "not_available", "unknown_source", "decode_error", "out_of_range",

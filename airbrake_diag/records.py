@@ -78,7 +78,8 @@ class ChamberEstimate:
 @dataclass(slots=True)
 class HealthEvent:
     """Something the receive path noticed: ``kind`` is a short code (see
-    :data:`airbrake_diag.health.EVENT_KINDS`), ``source`` what it concerns, ``detail`` text."""
+    :data:`airbrake_diag.pipeline.PIPELINE_EVENT_KINDS` and
+    :data:`airbrake_diag.daemon.DAEMON_EVENT_KINDS`), ``source`` what it concerns, ``detail`` text."""
 
     t_ns: int
     kind: str
