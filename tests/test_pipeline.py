@@ -194,3 +194,20 @@ long_stroke = false
     assert len(by["front_left"]) == len(by["front_right"]) == 1200
     assert np.abs(by["front_left"]).max() < 0.5
     assert np.abs(by["front_right"]).max() > 50.0
+
+
+def test_every_event_kind_is_documented(vehicle, clean_bus):
+    from airbrake_diag.pipeline import PIPELINE_EVENT_KINDS
+
+    codec = Pipeline(vehicle).codec
+    t = clean_bus.frames[10].t_ns
+    arb, data = codec.encode_chamber(4000.0, 7, vehicle.chambers[0].source_address)
+    bad = [RawFrame(t, 0x40, bytes(8), is_error=True), RawFrame(t, 0x04, bytes(8), is_error=True),
+           RawFrame(t, arb, data), RawFrame(t, arb, data[:3]),
+           RawFrame(t, arb & ~0xFF | 0x55, data), RawFrame(t, arb, b"\xff\xff" + data[2:])]
+    frames = clean_bus.frames[:10] + bad + clean_bus.frames[10:2000]
+    frames = frames[:500] + frames[520:] + frames[:600]  # a gap, then a clock jump back
+    recs = Pipeline(vehicle).run(frames)
+    kinds = {e.kind for e in events(recs)}
+    assert len(kinds) >= 9
+    assert kinds <= set(PIPELINE_EVENT_KINDS)
