@@ -1,0 +1,406 @@
+"""Real SocketCAN (vcan) in a virtme-ng VM: canplayer -> vcan0 -> ``airbrake-diag run`` -> MCAP.
+
+The host kernel has no CAN, so these tests boot Debian's kernel under QEMU (TCG) with
+tests/vm/vmrun.py and run tests/vm/guest_socketcan.sh inside: an outside peer (can-utils'
+``canplayer``) plays a simulator-made candump log onto vcan0 while the daemon logs it, and
+``candump`` records the bus as an independent witness. Checks on the host:
+
+* the harness alone (no daemon): candump sees exactly the frames canplayer played;
+* SIGTERM: exit 0; the MCAP (the project's reader and pymcap-cli's ``doctor``) holds exactly
+  the frames played, in order, with the witness's kernel timestamps; fault-free residuals small;
+* kill -9 while logging: ``airbrake-diag recover`` gives a doctor-clean MCAP whose frames are an
+  exact prefix of the bus, holding at least everything that was on disk 1 s before the kill.
+
+Skipped when the VM tools are missing, unless ``AIRBRAKE_REQUIRE_VM=1`` (CI): then they fail.
+A boot with the daemon takes minutes under emulation; see docs/vm-testing.md.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+VM_DIR = Path(__file__).resolve().parent / "vm"
+_spec = importlib.util.spec_from_file_location("airbrake_vmrun", VM_DIR / "vmrun.py")
+vmrun = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = vmrun
+_spec.loader.exec_module(vmrun)
+
+REQUIRE_VM = os.environ.get("AIRBRAKE_REQUIRE_VM") == "1"
+AIRBRAKE = str(vmrun.AIRBRAKE)
+PYMCAP_CLI = Path(sys.executable).parent / "pymcap-cli"
+SCENARIO = "apply_exhaust_90"
+#: Per boot [s]: the emulated guest needs minutes to import numpy/numba and start the daemon.
+VM_TIMEOUT_S = float(os.environ.get("AIRBRAKE_VM_TIMEOUT_S", "1500"))
+#: Fault-free residual RMS limit per chamber [kPa].
+RESIDUAL_RMS_LIMIT_KPA = 1.0
+#: canplayer timing jitter (p99, us) up to which the live residual must meet the limit above.
+JITTER_OK_US = 200.0
+#: The bound beyond it, a sanity check only: the error is the bus timing (seen: 1.6-8.7 kPa at
+#: a p99 jitter of 3.3-5.5 ms); the real check then is live == replay of the same bus [kPa].
+JITTERY_LIMIT_KPA = 25.0
+#: The daemon flushes its log every second (airbrake_diag.daemon.FLUSH_PERIOD_S).
+FLUSH_S = 1.0
+#: kill -9 this long into the 3 s playback [s].
+KILL_AT_S = 2.0
+
+pytestmark = [pytest.mark.vm, pytest.mark.timeout(VM_TIMEOUT_S + 600)]
+
+
+# ---------------------------------------------------------------- prerequisites
+def _require_vm() -> None:
+    missing = vmrun.missing_prerequisites()
+    if not missing:
+        return
+    reason = ("VM prerequisites missing: " + "; ".join(missing)
+              + " (see docs/vm-testing.md; .ci/run installs them)")
+    if REQUIRE_VM:
+        pytest.fail(reason + " -- and AIRBRAKE_REQUIRE_VM=1 demands the VM test",
+                    pytrace=False)
+    pytest.skip(reason)
+
+
+def _missing_commands() -> list[str]:
+    """The airbrake-diag subcommands this test drives that do not exist (yet)."""
+    if not Path(AIRBRAKE).is_file():
+        return [f"{AIRBRAKE} itself"]
+    top = subprocess.run([AIRBRAKE, "--help"], capture_output=True, text=True).stdout
+    missing = [f"'airbrake-diag {c}'" for c in ("run", "simulate", "recover")
+               if not re.search(rf"^\s+{c}\s", top, re.M)]
+    if "'airbrake-diag simulate'" not in missing:
+        sim = subprocess.run([AIRBRAKE, "simulate", "--help"], capture_output=True,
+                             text=True).stdout
+        if ".log" not in sim:
+            missing.append("'airbrake-diag simulate --out X.log' (candump output)")
+    try:
+        from airbrake_diag.io import mcap_log
+        getattr(mcap_log, "read_frames")
+    except (ImportError, AttributeError):
+        missing.append("airbrake_diag.io.mcap_log.read_frames")
+    return missing
+
+
+def _require_daemon() -> None:
+    missing = _missing_commands()
+    if missing:  # not a VM prerequisite: the project's own commands are not written yet
+        pytest.skip("daemon scenario not runnable yet: missing " + ", ".join(missing))
+
+
+# ---------------------------------------------------------------- helpers
+def parse_candump(path: Path) -> list[tuple[int, int, bytes]]:
+    """(time [us], id, data) of each line of a ``candump -L`` log (this test's own parser)."""
+    out = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        m = re.fullmatch(r"\((\d+)\.(\d{6})\)\s+\S+\s+([0-9A-Fa-f]+)#([0-9A-Fa-f]*)", line.strip())
+        assert m, f"{path}:{n}: not a candump -L line: {line!r}"
+        out.append((int(m[1]) * 1_000_000 + int(m[2]), int(m[3], 16), bytes.fromhex(m[4])))
+    return out
+
+
+def ids_data(frames) -> list[tuple[int, bytes]]:
+    return [(f[1], f[2]) for f in frames]
+
+
+def mcap_frames(path: Path, allow_truncated: bool = False) -> list[tuple[int, int, bytes]]:
+    """(time [ns], id, data) of the MCAP's /can/frames, with the project's reader."""
+    from airbrake_diag.io.mcap_log import read_frames
+
+    return [(f.t_ns, f.arbitration_id, bytes(f.data))
+            for f in read_frames(path, allow_truncated=allow_truncated)]
+
+
+def doctor(path: Path) -> str:
+    """pymcap-cli's ``doctor`` (an independent MCAP implementation); fails the test on errors."""
+    assert PYMCAP_CLI.is_file(), f"{PYMCAP_CLI} missing (test extra pymcap-cli)"
+    proc = subprocess.run([str(PYMCAP_CLI), "doctor", str(path)], capture_output=True,
+                          text=True, env={**os.environ, "COLUMNS": "200", "NO_COLOR": "1"},
+                          timeout=600)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 0 and "passed" in text, f"pymcap-cli doctor {path}:\n{text}"
+    assert not re.search(r"^\W*error\b", text, re.M | re.I), text
+    return text
+
+
+def first_difference(a: list, b: list) -> str:
+    for i, (x, y) in enumerate(zip(a, b)):
+        if x != y:
+            return f"first difference at frame {i}: {x!r} != {y!r}"
+    return f"lengths differ: {len(a)} != {len(b)}"
+
+
+def assert_vm_ok(run) -> None:
+    assert not run.timed_out, "VM timed out\n" + run.describe()
+    assert run.returncode == 0, run.describe()
+    assert run.status.get("result") == "ok", run.describe()
+    assert run.status.get("sanity") == "ok", run.describe()
+
+
+def report(run, name: str) -> None:
+    """Timings on the terminal (pytest -s or -rA) and next to the results."""
+    line = f"{name}: " + ", ".join(f"{k} {v:.1f}" for k, v in run.timings().items())
+    (run.results / "timings.txt").write_text(line + "\n")
+    print(line)
+
+
+# ---------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def vm_work(tmp_path_factory):
+    """Where the logs and the boots' results go: $AIRBRAKE_VM_RESULTS (kept, for a look
+    afterwards; .ci/run sets it) or a pytest temporary folder."""
+    _require_vm()
+    keep = os.environ.get("AIRBRAKE_VM_RESULTS")
+    if keep:
+        path = Path(keep).resolve()
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    return tmp_path_factory.mktemp("vm")
+
+
+@pytest.fixture(scope="module")
+def play_log(vm_work) -> Path:
+    """The simulator's candump log of the fault-free scenario (airbrake-diag simulate)."""
+    _require_daemon()
+    log = vm_work / f"{SCENARIO}.log"
+    proc = subprocess.run([AIRBRAKE, "simulate", "--scenario", SCENARIO, "--out", str(log)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert log.is_file() and log.stat().st_size > 0, proc.stdout
+    return log
+
+
+@pytest.fixture(scope="module")
+def harness_log(vm_work) -> Path:
+    """A candump log for the harness self-test that needs no project command: the simulator's
+    log when simulate can write one, else a synthetic 3 s, 3 kHz J1939-like log."""
+    if not _missing_commands():
+        log = vm_work / "harness.log"
+        proc = subprocess.run([AIRBRAKE, "simulate", "--scenario", SCENARIO, "--out",
+                               str(log)], capture_output=True, text=True)
+        if proc.returncode == 0:
+            return log
+    log = vm_work / "synthetic.log"
+    lines = []
+    for i in range(3000):
+        t = 1_700_000_000_000_000 + i * 1000
+        for k, (arb, dt) in enumerate(((0x18FF1011, 0), (0x18FF1212, 50), (0x18FF1121, 100))):
+            data = bytes([i & 0xFF, (i >> 8) & 0xFF, k, 0xFF, 0xFF, 0xFF, 0xFF, i % 251])
+            lines.append(f"({(t + dt) // 10**6}.{(t + dt) % 10**6:06d}) vcan0 "
+                         f"{arb:08X}#{data.hex().upper()}")
+    log.write_text("\n".join(lines) + "\n")
+    return log
+
+
+@pytest.fixture(scope="module")
+def numba_cache(vm_work, play_log) -> Path:
+    """The guest's numba cache, filled on the host with the guest's settings."""
+    cache = vmrun.cache_dir()
+    seconds = vmrun.warm_numba_cache(cache, play_log, vm_work)
+    print(f"host numba warm-up {seconds:.1f} s")
+    return cache
+
+
+def _boot(vm_work: Path, name: str, mode: str, log: Path, cache: Path | None, **extra):
+    results = vm_work / name
+    if results.exists():
+        shutil.rmtree(results)
+    cache = cache or vmrun.cache_dir()
+    run = vmrun.run_vm(results, vmrun.guest_env(mode, log, cache, **extra),
+                       rwdirs=[cache / "numba"] if mode != "witness" else [],
+                       timeout_s=VM_TIMEOUT_S)
+    report(run, name)
+    return run
+
+
+@pytest.fixture(scope="module")
+def witness_run(vm_work, harness_log):
+    return _boot(vm_work, "witness", "witness", harness_log, None)
+
+
+@pytest.fixture(scope="module")
+def term_run(vm_work, play_log, numba_cache):
+    return _boot(vm_work, "term", "term", play_log, numba_cache)
+
+
+@pytest.fixture(scope="module")
+def kill9_run(vm_work, play_log, numba_cache):
+    return _boot(vm_work, "kill9", "kill9", play_log, numba_cache, KILL_AT_S=KILL_AT_S)
+
+
+# ---------------------------------------------------------------- the harness alone
+def test_harness_canplayer_reaches_candump(witness_run, harness_log):
+    """vcan0 in the VM carries exactly what canplayer plays (no daemon involved)."""
+    assert_vm_ok(witness_run)
+    assert witness_run.status.get("canplayer_exit") == "0", witness_run.describe()
+    played = parse_candump(harness_log)
+    seen = parse_candump(witness_run.results / "candump.log")
+    assert ids_data(seen) == ids_data(played), first_difference(ids_data(seen),
+                                                                ids_data(played))
+    # canplayer keeps the log's timing: the witness spans about the log's duration
+    log_span = (played[-1][0] - played[0][0]) * 1e-6
+    bus_span = (seen[-1][0] - seen[0][0]) * 1e-6
+    assert log_span * 0.9 <= bus_span <= log_span + 30.0, (log_span, bus_span)
+
+
+# ---------------------------------------------------------------- SIGTERM
+def test_daemon_sigterm_exit_zero(term_run):
+    assert_vm_ok(term_run)
+    assert term_run.status.get("canplayer_exit") == "0", term_run.describe()
+    assert "drain_timeout" not in term_run.status, term_run.describe()
+    assert "stop_timeout" not in term_run.status, term_run.describe()
+    assert term_run.status.get("daemon_exit") == "0", term_run.describe()
+    out = (term_run.results / "daemon.stdout").read_text()
+    assert "stopped (signal SIGTERM)" in out, out
+
+
+def test_daemon_mcap_holds_every_frame_played(term_run, play_log):
+    assert_vm_ok(term_run)
+    path = term_run.results / "daemon.mcap"
+    assert path.is_file(), term_run.describe()
+    doctor(path)
+    logged = mcap_frames(path)
+    played = parse_candump(play_log)
+    witness = parse_candump(term_run.results / "candump.log")
+    assert ids_data(witness) == ids_data(played), "the bus itself lost frames: " + \
+        first_difference(ids_data(witness), ids_data(played))
+    assert ids_data(logged) == ids_data(played), first_difference(ids_data(logged),
+                                                                 ids_data(played))
+    # the daemon's receive times are the kernel's, the same as candump's (to within the
+    # float seconds that python-can hands over: a microsecond or two)
+    worst = max(abs(t_ns / 1000 - t_us) for (t_ns, _, _), (t_us, _, _) in zip(logged, witness))
+    assert worst <= 2.0, f"daemon and candump timestamps differ by up to {worst} us"
+    out = (term_run.results / "daemon.stdout").read_text()
+    assert f"{len(played)} received, 0 dropped" in out, out
+
+
+def last_status(path: Path) -> dict:
+    """The last /health/status snapshot of an MCAP log."""
+    from airbrake_diag.io.mcap_log import iter_messages
+
+    snaps = [json.loads(m.data) for m in iter_messages(path, topics=["/health/status"])]
+    assert snaps, f"{path}: no /health/status message"
+    return snaps[-1]
+
+
+def chamber_rms(path: Path) -> dict[str, tuple[float, int]]:
+    """Per chamber: RMS of the residuals of its /chamber/<id> estimates (resynced ones are 0 by
+    construction and left out, as the pipeline does) and the number of estimates."""
+    from airbrake_diag.io.mcap_log import iter_messages
+
+    sums: dict[str, list] = {}
+    for m in iter_messages(path):
+        if m.topic.startswith("/chamber/"):
+            acc = sums.setdefault(m.topic.removeprefix("/chamber/"), [0.0, 0, 0])
+            e = json.loads(m.data)
+            acc[2] += 1
+            if e.get("residual_kpa") is not None and not e.get("resynced"):
+                acc[0] += e["residual_kpa"] ** 2
+                acc[1] += 1
+    return {c: ((a[0] / a[1]) ** 0.5 if a[1] else float("nan"), a[2]) for c, a in sums.items()}
+
+
+def replay_rms(log: Path, out: Path) -> dict[str, tuple[float, int]]:
+    """``airbrake-diag replay`` of a candump log on the host: :func:`chamber_rms` of its MCAP."""
+    out.unlink(missing_ok=True)
+    proc = subprocess.run([AIRBRAKE, "replay", str(log), "--out", str(out), "--no-progress"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return chamber_rms(out)
+
+
+def bus_jitter_us(played, witness) -> float:
+    """99th percentile of how much canplayer's lateness changes from one frame to the next
+    [us]: the timing error the bus adds to the log (whose frames are 50 us apart)."""
+    lag = [(w[0] - witness[0][0]) - (p[0] - played[0][0]) for p, w in zip(played, witness)]
+    steps = sorted(abs(b - a) for a, b in zip(lag, lag[1:]))
+    return float(steps[int(0.99 * (len(steps) - 1))])
+
+
+def test_daemon_fault_free_residuals_small(term_run, play_log, vm_work):
+    """The fault-free scenario, live on vcan0: the model tracks the simulated chamber.
+
+    The daemon's frame clock is the kernel's receive time, i.e. when canplayer sent each frame.
+    Under emulation canplayer's timing wobbles by up to milliseconds, and the residual of a
+    fast application grows with it (dp/dt is a few kPa per ms). So: (1) the daemon's live
+    residual equals what the same pipeline computes on the host from the bus as candump saw
+    it (frames and times); (2) with the simulator's own timing the residual is < 1 kPa; (3)
+    live, < 1 kPa whenever the bus timing was faithful (jitter p99 <= JITTER_OK_US), else
+    the measured jitter is reported with a looser bound.
+    """
+    assert_vm_ok(term_run)
+    path = term_run.results / "daemon.mcap"
+    live = last_status(path)
+    rms = live["residual_rms_kpa"]
+    assert rms, live
+    chamber_frames = live["counters"]["chamber"]
+    live_est = chamber_rms(path)
+    witness_log = term_run.results / "candump.log"
+    bus = replay_rms(witness_log, vm_work / "replay_of_bus.mcap")
+    ideal = replay_rms(play_log, vm_work / "replay_of_simulator.mcap")
+    jitter = bus_jitter_us(parse_candump(play_log), parse_candump(witness_log))
+    note = (f"residual RMS [kPa]: live {rms}; replay of the bus as candump saw it "
+            f"{ {c: round(v[0], 4) for c, v in bus.items()} }; replay of the simulator's log "
+            f"{ {c: round(v[0], 4) for c, v in ideal.items()} }; canplayer jitter p99 "
+            f"{jitter:.0f} us; live counters {live['counters']}")
+    print(note)
+    (term_run.results / "residuals.txt").write_text(note + "\n")
+    for chamber, value in rms.items():
+        assert value is not None, note
+        own, n = live_est[chamber]
+        # an RMS over few estimates says nothing: most chamber frames must have been compared
+        assert n >= 0.9 * chamber_frames, (chamber, n, chamber_frames, note)
+        assert abs(own - value) <= 0.01 + 0.01 * value, (own, note)  # status agrees with records
+        assert ideal[chamber][0] < RESIDUAL_RMS_LIMIT_KPA, note
+        same = bus[chamber][0]
+        assert abs(value - same) <= 0.02 + 0.02 * same, "live != replay of the same bus: " + note
+        limit = RESIDUAL_RMS_LIMIT_KPA if jitter <= JITTER_OK_US else JITTERY_LIMIT_KPA
+        assert value < limit, note
+
+
+# ---------------------------------------------------------------- kill -9
+def test_daemon_kill9_then_recover(kill9_run, play_log, vm_work):
+    assert_vm_ok(kill9_run)
+    status = kill9_run.status
+    assert status.get("daemon_exit") == "137", kill9_run.describe()  # 128 + SIGKILL
+    live = kill9_run.results / "daemon.mcap"
+    assert live.is_file(), kill9_run.describe()
+    recovered = vm_work / "kill9_recovered.mcap"
+    proc = subprocess.run([AIRBRAKE, "recover", str(live), str(recovered)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    doctor(recovered)
+    frames = mcap_frames(recovered)  # a complete file now: no allow_truncated
+    witness = parse_candump(kill9_run.results / "candump.log")
+    played = parse_candump(play_log)
+    assert ids_data(witness) == ids_data(played), first_difference(ids_data(witness),
+                                                                   ids_data(played))
+    # what survived is exactly the start of the bus: nothing reordered, corrupted or skipped
+    assert frames, "nothing recovered\n" + proc.stdout + "\n" + kill9_run.describe()
+    assert ids_data(frames) == ids_data(witness[:len(frames)]), first_difference(
+        ids_data(frames), ids_data(witness[:len(frames)]))
+    # everything on disk a second before the kill survives (the daemon flushes every second);
+    # the copy may end inside a chunk that was being written: its complete chunks count
+    pre = kill9_run.results / "pre_kill.mcap"
+    assert pre.is_file(), kill9_run.describe()
+    before = mcap_frames(pre, allow_truncated=True)
+    assert len(frames) >= len(before), (len(frames), len(before))
+    assert ids_data(before) == ids_data(frames[:len(before)])
+    # the log grew while the daemon worked: at least one flush between the copy and the kill
+    # and all frames of the file's last second before the kill are there
+    sizes = [tuple(map(float, line.split()))
+             for line in (kill9_run.results / "sizes.log").read_text().splitlines()
+             if len(line.split()) == 2]
+    kill_t = float(status["kill_time"])
+    growth = [t for (t, s), (_, s0) in zip(sizes[1:], sizes) if s > s0 and t <= kill_t]
+    assert growth, f"daemon.mcap never grew before the kill: {sizes[:5]}..."
+    print(f"kill -9 at {KILL_AT_S} s into playback: {len(before)} frames on disk 1 s before, "
+          f"{len(frames)} recovered of {len(witness)} played; {proc.stdout.strip()}")
