@@ -93,7 +93,11 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load_model_params(args: argparse.Namespace) -> ModelParams:
     """Parameters from ``--config`` (or the embedded default) with the command-line overrides."""
-    params = load_params(args.config)
+    return apply_model_overrides(load_params(args.config), args)
+
+
+def apply_model_overrides(params: ModelParams, args: argparse.Namespace) -> ModelParams:
+    """``params`` with ``--dt``, ``--secondary`` and ``--supply-mode`` applied."""
     if args.dt is not None:
         params = params.replace_section("numerics", dt_s=args.dt)
     if args.secondary:

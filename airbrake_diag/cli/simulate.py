@@ -23,6 +23,7 @@ import numpy as np
 
 from airbrake_diag.cli import (
     add_model_arguments,
+    apply_model_overrides,
     finite_float,
     load_model_params,
     nonnegative_float,
@@ -184,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
 
         vehicle = load_vehicle(args.vehicle)
         targets = _fault_chambers(vehicle, args.fault_chamber)
-        nominal = _model_overrides(vehicle.model, args)
+        nominal = apply_model_overrides(vehicle.model, args)
     else:
         nominal = load_model_params(args)
     fault_spec = _spec(faults.FaultSpec, FAULT_FLAGS, args)
@@ -249,17 +250,6 @@ def _frame_format(path: str) -> str | None:
     return {"log": "candump", "mcap": "mcap"}.get(suffix)
 
 
-def _model_overrides(params, args: argparse.Namespace):
-    """``params`` with ``--dt``, ``--secondary`` and ``--supply-mode`` applied."""
-    if args.dt is not None:
-        params = params.replace_section("numerics", dt_s=args.dt)
-    if args.secondary:
-        params = params.replace_section("secondary", enabled=True)
-    if args.supply_mode is not None:
-        params = params.replace_section("supply", mode=args.supply_mode)
-    return params
-
-
 def _fault_chambers(vehicle, requested: list[str] | None) -> list[str]:
     ids = [c.id for c in vehicle.chambers]
     if not requested:
@@ -284,7 +274,7 @@ def _write_frames(args: argparse.Namespace, vehicle, inputs, fault_spec,
 
     plant = {}
     for c in vehicle.chambers:
-        params = _model_overrides(vehicle.model_for(c), args)
+        params = apply_model_overrides(vehicle.model_for(c), args)
         plant[c.id] = faults.apply_to_params(params, fault_spec) if c.id in targets else params
     sensor = None
     if any(getattr(args, f.dest) is not None for f in SENSOR_FLAGS):
