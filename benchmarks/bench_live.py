@@ -59,7 +59,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import gc
-import json
 import math
 import os
 import platform
@@ -88,8 +87,8 @@ from airbrake_diag.vehicle import VehicleConfig, load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from benchcore import (  # noqa: E402 - the benchmarks folder is not a package
-    _jsonable,
     _verdict,
+    bench_main,
     loadavg,
     pin_to_one_core,
     restore_affinity,
@@ -513,15 +512,7 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    t0 = time.perf_counter()
-    report = run(args)
-    report["total_wall_s"] = time.perf_counter() - t0
-    print(f"\ntotal benchmark time {report['total_wall_s']:.0f} s wall")
-    if args.json:
-        Path(args.json).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
-        print(f"figures written to {args.json}")
-    return 0
+    return bench_main(build_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -101,12 +101,10 @@ window [kPa], against a reference solution of the same equations:
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import math
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -127,10 +125,12 @@ from airbrake_diag.sim.scenarios import InputSeries, build_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from benchcore import (  # noqa: E402 - the benchmarks folder is not a package
-    _jsonable,
+    Timing,
     _verdict,
+    bench_main,
     pin_to_one_core,
     restore_affinity,
+    timed,
 )
 
 #: Target: milliseconds per simulated second (10,000 RK4 steps at dt = 1e-4 s).
@@ -175,36 +175,10 @@ def max_abs_error_kpa(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) / 1e3
 
 
-@dataclass
-class Timing:
-    """CPU and wall seconds of repeated runs of one thing."""
-
-    cpu_s: list[float] = field(default_factory=list)
-    wall_s: list[float] = field(default_factory=list)
-
-    def add(self, cpu: float, wall: float) -> None:
-        self.cpu_s.append(cpu)
-        self.wall_s.append(wall)
-
-    @property
-    def cpu(self) -> float:
-        return statistics.median(self.cpu_s)
-
-    @property
-    def wall(self) -> float:
-        return statistics.median(self.wall_s)
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"cpu_s": self.cpu_s, "wall_s": self.wall_s, "median_cpu_s": self.cpu,
-                "median_wall_s": self.wall}
-
 
 def _timed(fn: Callable[[], Any]) -> tuple[float, float, Any]:
-    """(CPU seconds, wall seconds, result) of one call."""
-    gc.collect()
-    c0, w0 = time.thread_time(), time.perf_counter()
-    out = fn()
-    return time.thread_time() - c0, time.perf_counter() - w0, out
+    """(CPU seconds by time.thread_time, wall seconds, result) of one call."""
+    return timed(fn, time.thread_time)
 
 
 # ------------------------------------------------------------------------------- our model
@@ -970,15 +944,7 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    t0 = time.perf_counter()
-    report = run(args)
-    report["total_wall_s"] = time.perf_counter() - t0
-    print(f"\ntotal benchmark time {report['total_wall_s']:.0f} s wall")
-    if args.json:
-        Path(args.json).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
-        print(f"figures written to {args.json}")
-    return 0
+    return bench_main(build_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -60,17 +60,14 @@ import argparse
 import cProfile
 import dataclasses
 import gc
-import json
 import math
 import os
 import platform
 import pstats
-import statistics
 import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -89,11 +86,13 @@ from airbrake_diag.vehicle import VehicleConfig, load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from benchcore import (  # noqa: E402 - the benchmarks folder is not a package
-    _jsonable,
+    Timing,
     _verdict,
+    bench_main,
     loadavg,
     pin_to_one_core,
     restore_affinity,
+    timed,
 )
 
 #: Target: seconds of log replayed per second of CPU, end to end.
@@ -112,36 +111,10 @@ FORMATS = ("mcap", "candump")
 # --------------------------------------------------------------------------------- utilities
 
 
-@dataclass
-class Timing:
-    """Process-CPU and wall seconds of repeated runs of one thing."""
-
-    cpu_s: list[float] = field(default_factory=list)
-    wall_s: list[float] = field(default_factory=list)
-
-    def add(self, cpu: float, wall: float) -> None:
-        self.cpu_s.append(cpu)
-        self.wall_s.append(wall)
-
-    @property
-    def cpu(self) -> float:
-        return statistics.median(self.cpu_s)
-
-    @property
-    def wall(self) -> float:
-        return statistics.median(self.wall_s)
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"cpu_s": self.cpu_s, "wall_s": self.wall_s, "median_cpu_s": self.cpu,
-                "median_wall_s": self.wall}
-
 
 def _timed(fn: Callable[[], Any]) -> tuple[float, float, Any]:
-    """(process CPU seconds, wall seconds, result) of one call, after a garbage collection."""
-    gc.collect()
-    c0, w0 = time.process_time(), time.perf_counter()
-    out = fn()
-    return time.process_time() - c0, time.perf_counter() - w0, out
+    """(CPU seconds by time.process_time, wall seconds, result) of one call."""
+    return timed(fn, time.process_time)
 
 
 # ------------------------------------------------------------------------------------ the log
@@ -504,15 +477,7 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    t0 = time.perf_counter()
-    report = run(args)
-    report["total_wall_s"] = time.perf_counter() - t0
-    print(f"\ntotal benchmark time {report['total_wall_s']:.0f} s wall")
-    if args.json:
-        Path(args.json).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
-        print(f"figures written to {args.json}")
-    return 0
+    return bench_main(build_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import gc
+import json
 import math
 import os
+import statistics
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -85,3 +90,49 @@ def _jsonable(obj: Any) -> Any:
         return str(obj)
     return obj
 
+
+
+@dataclass
+class Timing:
+    """CPU and wall seconds of repeated runs of one thing (medians reported)."""
+
+    cpu_s: list[float] = field(default_factory=list)
+    wall_s: list[float] = field(default_factory=list)
+
+    def add(self, cpu: float, wall: float) -> None:
+        self.cpu_s.append(cpu)
+        self.wall_s.append(wall)
+
+    @property
+    def cpu(self) -> float:
+        return statistics.median(self.cpu_s)
+
+    @property
+    def wall(self) -> float:
+        return statistics.median(self.wall_s)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"cpu_s": self.cpu_s, "wall_s": self.wall_s, "median_cpu_s": self.cpu,
+                "median_wall_s": self.wall}
+
+
+def timed(fn: Callable[[], Any], cpu_clock: Callable[[], float]) -> tuple[float, float, Any]:
+    """(CPU seconds by ``cpu_clock``, wall seconds, result) of one call, after a collection."""
+    gc.collect()
+    c0, w0 = cpu_clock(), time.perf_counter()
+    out = fn()
+    return cpu_clock() - c0, time.perf_counter() - w0, out
+
+
+def bench_main(build_parser: Callable[[], Any], run: Callable[[Any], dict],
+               argv: Sequence[str] | None) -> int:
+    """Parse, run, print the total time and write ``--json``; a benchmark always exits 0."""
+    args = build_parser().parse_args(argv)
+    t0 = time.perf_counter()
+    report = run(args)
+    report["total_wall_s"] = time.perf_counter() - t0
+    print(f"\ntotal benchmark time {report['total_wall_s']:.0f} s wall")
+    if args.json:
+        Path(args.json).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
+        print(f"figures written to {args.json}")
+    return 0
