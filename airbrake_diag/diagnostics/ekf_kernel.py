@@ -24,7 +24,6 @@ perturbed component (forward finite differences), all in one compiled call.
 
 from __future__ import annotations
 
-
 from airbrake_diag.model import kernel
 
 N_X = 4
