@@ -109,6 +109,16 @@ class ApplicationDetector:
         self._min_force_release = float("inf")
         self._t_rest: int | None = None
 
+    @property
+    def state(self) -> str:
+        """``idle``, ``applied`` (control applied, before its release) or ``releasing``."""
+        return ("idle", "applied", "releasing")[self._state]
+
+    @property
+    def start_ns(self) -> int | None:
+        """First control movement of the open application [ns], None when idle."""
+        return None if self._state == _IDLE else self._t0
+
     def _active(self, force_n: float, plunger_mm: float) -> bool:
         return force_n > self.c.control_on_n or plunger_mm > self.c.control_on_mm
 

@@ -73,15 +73,21 @@ def measurement_jacobian(x, mu_ref, prm_base, prm, area_per_rate_m2, eps, h_row)
 
 @_jit
 def propagate(model_state, x, seg_t, seg_in, n_seg, held, t0, t1, dt, prm_base,
-              area_per_rate_m2, mu_ref, eps, x_out, f_out, work_prm, work_state, diag, mass):
+              area_per_rate_m2, mu_ref, eps, n_jac, x_out, f_out, work_prm, work_state, diag,
+              mass):
     """Integrate estimate ``x`` from ``t0`` to ``t1`` [s] through the input schedule.
 
     ``model_state`` (the kernel state: valve reference, phases) is advanced with the nominal
     estimate. ``x_out`` receives f(x), ``f_out`` the Jacobian df/dx. Parameters are random
-    walks: their rows of the Jacobian are the identity.
+    walks: their rows of the Jacobian are the identity. Only the first ``n_jac`` columns of
+    the air-content row are differentiated (one extra integration each); the others are set
+    to zero, which makes those parameters "consider" states that the pressure samples do not
+    update (the estimator feeds them from per-application measurements instead).
     """
     nominal_state = model_state.copy()
-    for j in range(-1, N_X):
+    for j in range(N_X):
+        f_out[X_MU, j] = 0.0
+    for j in range(-1, n_jac):
         xx = x.copy()
         if j >= 0:
             xx[j] += eps[j]

@@ -2,12 +2,26 @@
 
 State (see :mod:`airbrake_diag.diagnostics.ekf_kernel`): chamber air content, leak [psi/min
 at 90 psig], push-rod stroke at shoe contact [mm], flow-area scale [-]; the last three are
-random walks that explain the faults. Measurement: chamber pressure [kPa gauge].
+random walks that explain the faults.
 
-``predict_x`` is overridden to integrate the model over the frame interval with the inputs
-that held during it, and sets ``F`` to the finite-difference Jacobian of that integration
-before filterpy propagates the covariance. NIS is computed from ``y`` and ``SI`` (not from
-``log_likelihood``, which costs ~70 us). Pure: time is an argument.
+Two measurement channels feed the same filter:
+
+* every chamber-pressure sample [kPa gauge] (:meth:`ChamberEstimator.update`): ``predict_x``
+  is overridden to integrate the model over the frame interval with the inputs that held
+  during it, and sets ``F`` to the finite-difference Jacobian of that integration before
+  filterpy propagates the covariance. By default only the air content is differentiated
+  (``pressure_jac_states = 1``): the parameters are *consider* states of the sample updates,
+  used by the prediction but not corrected by single samples. Reason, measured
+  (docs/estimation.md): sample by sample, the fill delay of a long push rod is explained by a
+  lower flow scale, and the filter drove a 50.8 mm stroke to its lower bound;
+* per-application measurements of the parameters (:meth:`ChamberEstimator.observe`): the
+  batch fit of (stroke, flow scale) to the apply transient
+  (:mod:`airbrake_diag.diagnostics.transient_fit`) and the applied-leakage rate from the
+  reservoir's fall during a held application (:mod:`airbrake_diag.diagnostics.leakage`), each
+  with its covariance, through filterpy's ``update`` with their own ``H`` and ``R``.
+
+NIS is computed from ``y`` and ``SI`` (not from ``log_likelihood``, which costs ~70 us). Pure:
+time is an argument.
 """
 
 from __future__ import annotations
@@ -25,7 +39,7 @@ from airbrake_diag.sim.faults import leak_area_for_rate_m2
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Noise model and priors; the defaults live in ``configs/estimator.toml``."""
+    """Noise model and priors ([estimator] of ``configs/diagnostics.toml``)."""
 
     measurement_sigma_kpa: float = 0.5
     air_content_q_rel_per_sqrt_s: float = 0.05
@@ -42,6 +56,8 @@ class EstimatorConfig:
     flow_min: float = 0.05
     flow_max: float = 1.2                    # a valve does not flow much more than new
     leak_max_psi_min: float = 200.0
+    pressure_jac_states: int = 1             # 1: parameters are consider states of samples
+    dt_s: float | None = 5e-4                # RK4 step of the prediction; None: the model's
 
 
 @dataclass(frozen=True)
@@ -74,7 +90,7 @@ class _ModelEKF(ExtendedKalmanFilter):
         x = np.ascontiguousarray(self.x[:, 0])
         ek.propagate(o.model_state, x, o._pend_t, o._pend_in, o._n_pend, o._held, o._t_s,
                      o._t_next, o._dt, o._prm_base, o._area_per_rate, o._mu_ref, o._eps,
-                     o._x_out, o._f_out, o._work_prm, o._work_state, o._diag, o._mass)
+                     o._n_jac, o._x_out, o._f_out, o._work_prm, o._work_state, o._diag, o._mass)
         self.F = o._f_out.copy()
         self.x = o._x_out.reshape(ek.N_X, 1).copy()
 
@@ -88,7 +104,7 @@ class ChamberEstimator:
         self.config = config
         self._prm_base = params.kernel_vector()
         self._p_atm = params.flow.p_atm_pa
-        self._dt = params.numerics.dt_s
+        self._dt = config.dt_s if config.dt_s else params.numerics.dt_s
         self._area_per_rate = leak_area_for_rate_m2(params, 1.0)
         self._work_prm = self._prm_base.copy()
         self._mu_ref = float(self._prm_base[kernel.MU_C])
@@ -112,6 +128,7 @@ class ChamberEstimator:
         x0[ek.X_MU] = ek.mu_of_pressure(chamber_pa, x0, self._mu_ref, self._prm_base,
                                         self._work_prm, self._area_per_rate)
         self._eps = np.array([1e-6, 0.05, 0.05, 1e-3])
+        self._n_jac = int(min(max(config.pressure_jac_states, 1), ek.N_X))
         f = _ModelEKF(self)
         f.x = x0.reshape(ek.N_X, 1)
         f.P = np.diag([1e-6, config.leak_prior_sigma_psi_min ** 2,
@@ -177,11 +194,8 @@ class ChamberEstimator:
         self._n_pend = rest
         self._t_s = self._t_next
         f.update(np.array([[measured_kpa]]), self._hjac, self._hx)
+        self._project()
         x = f.x[:, 0]
-        # keep the random walks in their physical ranges (projection onto the box)
-        x[ek.X_LEAK] = min(max(x[ek.X_LEAK], 0.0), c.leak_max_psi_min)
-        x[ek.X_STROKE] = min(max(x[ek.X_STROKE], c.stroke_min_mm), c.stroke_max_mm)
-        x[ek.X_FLOW] = min(max(x[ek.X_FLOW], c.flow_min), c.flow_max)
         y = float(f.y[0, 0])
         s = float(f.S[0, 0])
         nis = y * y * float(f.SI[0, 0])
@@ -195,6 +209,43 @@ class ChamberEstimator:
             flow_scale=float(x[ek.X_FLOW]), flow_sigma=float(sig[ek.X_FLOW]),
             innovation_kpa=y, innovation_var_kpa2=s, nis=nis)
 
+    def observe(self, components: tuple[int, ...], z: np.ndarray, r: np.ndarray) -> float:
+        """A direct measurement ``z`` of state ``components`` (indices of
+        :mod:`ekf_kernel`, e.g. ``(X_STROKE, X_FLOW)``) with covariance ``r``, such as one
+        application's transient fit; returns its NIS. Units those of the state."""
+        f = self.ekf
+        idx = list(components)
+        h = np.zeros((len(idx), ek.N_X))
+        for row, k in enumerate(idx):
+            h[row, k] = 1.0
+        zc = np.asarray(z, dtype=np.float64).reshape(len(idx), 1)
+        f.update(zc, lambda _x: h, lambda x: h @ x, R=np.asarray(r, dtype=np.float64))
+        self._project()
+        y = f.y.reshape(len(idx))
+        return float(y @ f.SI @ y)
+
+    def _project(self) -> None:
+        """Keep the random walks in their physical ranges (projection onto the box)."""
+        c = self.config
+        x = self.ekf.x[:, 0]
+        x[ek.X_LEAK] = min(max(x[ek.X_LEAK], 0.0), c.leak_max_psi_min)
+        x[ek.X_STROKE] = min(max(x[ek.X_STROKE], c.stroke_min_mm), c.stroke_max_mm)
+        x[ek.X_FLOW] = min(max(x[ek.X_FLOW], c.flow_min), c.flow_max)
+
+    def parameters(self) -> dict[str, float]:
+        """Current parameter estimates and their 1-sigma: leak [psi/min at 90 psig], stroke
+        [mm], flow scale [-]."""
+        x = self.ekf.x[:, 0]
+        sig = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
+        return {"leak_psi_min": float(x[ek.X_LEAK]), "leak_sigma": float(sig[ek.X_LEAK]),
+                "stroke_mm": float(x[ek.X_STROKE]), "stroke_sigma": float(sig[ek.X_STROKE]),
+                "flow_scale": float(x[ek.X_FLOW]), "flow_sigma": float(sig[ek.X_FLOW])}
+
+    @property
+    def leak_area_m2(self) -> float:
+        """The leak estimate as an effective area [m^2]."""
+        return max(float(self.ekf.x[ek.X_LEAK, 0]), 0.0) * self._area_per_rate
+
     def _hx(self, x):
         xv = np.ascontiguousarray(x[:, 0])
         return np.array([[(ek.pressure_of(xv, self._mu_ref, self._prm_base, self._work_prm,
@@ -204,4 +255,5 @@ class ChamberEstimator:
         xv = np.ascontiguousarray(x[:, 0])
         ek.measurement_jacobian(xv, self._mu_ref, self._prm_base, self._work_prm,
                                 self._area_per_rate, self._eps, self._h_row)
+        self._h_row[self._n_jac:] = 0.0
         return self._h_row.reshape(1, ek.N_X).copy()

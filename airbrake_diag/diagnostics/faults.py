@@ -161,6 +161,21 @@ class FaultManager:
             return self._edge(t_ns, fd, chamber, tr, failing, detail)
         return None
 
+    def is_active(self, code: str, chamber: str | None = None) -> bool:
+        """Whether fault ``code`` (of ``chamber`` for per-chamber faults) is raised now."""
+        fd = self.catalogue[code]
+        tr = self._tracks.get((code, chamber if fd.per_chamber else None))
+        return bool(tr and tr.active)
+
+    def any_active(self, chamber: str, codes: tuple[str, ...]) -> bool:
+        """Whether any of the per-chamber ``codes`` is raised for ``chamber``."""
+        return any(self.is_active(c, chamber) for c in codes)
+
+    def restart_timers(self) -> None:
+        """Forget pending time-evidence debounces (after the frame clock jumped back)."""
+        for tr in self._tracks.values():
+            tr.since_ns = None
+
     def active(self) -> list[ActiveFault]:
         out = []
         for (code, chamber), tr in sorted(self._tracks.items(), key=lambda kv: (kv[0][0],

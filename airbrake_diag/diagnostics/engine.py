@@ -1,0 +1,680 @@
+"""The diagnostics stage: pipeline records in, estimates, applications and fault edges out.
+
+:class:`Diagnostics` consumes the records of :meth:`airbrake_diag.pipeline.Pipeline.step`
+(treadle and supply samples, per-chamber lockstep estimates, health events) in order and
+returns new records:
+
+* :class:`~airbrake_diag.diagnostics.estimator.Estimate`: one per EKF update (every
+  ``ekf_update_every`` chamber samples) with innovation, S, NIS and the parameter estimates
+  with their sigma;
+* :class:`ApplicationReport`: every brake application (start, end, peak, FMVSS 121 apply and
+  release times and verdicts) with the stroke, flow and leak evidence of that application and
+  the filter's estimates after it;
+* :class:`~airbrake_diag.diagnostics.faults.FaultEdge`: fault raised / cleared.
+
+Per chamber: an :class:`~airbrake_diag.diagnostics.applications.ApplicationDetector`; a
+:class:`~airbrake_diag.diagnostics.estimator.ChamberEstimator` (filterpy EKF) updated by the
+pressure samples and, once per application, by the transient fit of (stroke, flow scale)
+(:mod:`transient_fit`) and the reservoir's applied leakage (:mod:`leakage`); a stuck-sensor
+test against the model; a CUSUM on the EKF's NIS. The decisions follow the catalogue
+(``configs/faults.toml``) through :class:`~airbrake_diag.diagnostics.faults.FaultManager`: an
+estimate must pass its limit by ``k_sigma`` sigma (estimate uncertainty, never below a model
+error floor) in ``raise_n`` consecutive applications, or a condition must hold ``raise_s``.
+
+Pure: no clock, no I/O (configuration is read by :func:`load_diagnostics_config`, called by
+the shell).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections import deque
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from airbrake_diag.diagnostics import ekf_kernel as ek
+from airbrake_diag.diagnostics.applications import (
+    Application,
+    ApplicationDetector,
+    TimingCriteria,
+)
+from airbrake_diag.diagnostics.estimator import ChamberEstimator, Estimate, EstimatorConfig
+from airbrake_diag.diagnostics.faults import FaultEdge, FaultManager, load_catalogue
+from airbrake_diag.diagnostics.leakage import (
+    QUANTUM_VARIANCE_KPA2,
+    leak_from_slope,
+    supply_is_reservoir,
+)
+from airbrake_diag.diagnostics.transient_fit import TransientFit, fit_transient
+from airbrake_diag.errors import ConfigError
+from airbrake_diag.records import (
+    ChamberEstimate,
+    HealthEvent,
+    HealthSnapshot,
+    PressureSample,
+    TreadleSample,
+)
+from airbrake_diag.units import PSI_PA
+from airbrake_diag.vehicle import VehicleConfig, config_dir
+
+_PSI_KPA = PSI_PA / 1000.0
+
+#: Per-chamber faults that explain a model mismatch (MODEL_MISMATCH is not raised with them).
+EXPLAINING = ("LEAK", "PUSHROD_OUT_OF_ADJUSTMENT", "RESTRICTED_FLOW", "SENSOR_STALE",
+              "SENSOR_OUT_OF_RANGE", "SENSOR_STUCK")
+
+
+@dataclass(frozen=True)
+class DecisionConfig:
+    """Fault decisions and evidence gathering (``configs/diagnostics.toml`` [decisions])."""
+
+    k_sigma: float = 2.0                     # estimate beyond its limit by this many sigma
+    stroke_floor_mm: float = 1.0             # decision sigma never below (model error)
+    flow_floor: float = 0.03
+    leak_floor_psi_min: float = 0.5
+    restricted_flow_limit: float = 0.7       # flow-area scale below this: restricted
+    leak_limit_psi_min: float = 3.0          # CDL applied-leakage limit, single vehicle
+    stuck_min_model_change_kpa: float = 20.0
+    nis_cusum_drift: float = 4.0
+    nis_cusum_threshold: float = 100.0
+    time_eval_period_s: float = 0.01
+
+
+@dataclass(frozen=True)
+class EvidenceConfig:
+    """Per-application evidence (``configs/diagnostics.toml`` [fit] and [leak])."""
+
+    fit_window_s: float = 0.4                # apply transient fitted from first movement
+    fit_dt_s: float = 5e-4                   # RK4 step of the fit (same result as 1e-4 s)
+    fit_pre_s: float = 0.01
+    fit_min_window_s: float = 0.25
+    fit_min_peak_psig: float = 20.0
+    fit_max_start_kpa: float = 10.0          # the chamber must start released
+    stroke_model_sigma_mm: float = 1.5       # added to the fit's variance (Table I error)
+    flow_model_sigma: float = 0.03
+    hold_settle_s: float = 0.6               # hold window starts this long after first movement
+    hold_min_s: float = 0.8
+    hold_force_band: float = 0.03            # force within +-3 % of the window's first
+    hold_chamber_band_kpa: float = 7.0
+    leak_model_sigma_psi_min: float = 0.3
+    supply_kind: str = "auto"                # auto | reservoir | regulated
+    reservoir_min_drop_kpa: float = 2.0
+
+
+@dataclass(frozen=True)
+class DiagnosticsConfig:
+    estimator: EstimatorConfig = EstimatorConfig()
+    criteria: TimingCriteria = TimingCriteria()
+    decisions: DecisionConfig = DecisionConfig()
+    evidence: EvidenceConfig = EvidenceConfig()
+    ekf_update_every: int = 10
+    catalogue_path: str = ""
+
+
+def _section(cls, table: dict, source: str, name: str):
+    known = {f.name for f in fields(cls)}
+    unknown = set(table) - known
+    if unknown:
+        raise ConfigError(f"{source}: [{name}] has unknown keys {sorted(unknown)}")
+    try:
+        return cls(**table)
+    except TypeError as exc:
+        raise ConfigError(f"{source}: [{name}]: {exc}") from exc
+
+
+def load_diagnostics_config(path: str | Path | None = None) -> DiagnosticsConfig:
+    """Read ``configs/diagnostics.toml`` (default) and the FMVSS and fault tables next to it."""
+    path = Path(path) if path else config_dir() / "diagnostics.toml"
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"cannot read diagnostics config {path}: {exc}") from exc
+    base = path.parent
+    fmvss = base / data.get("fmvss121", "fmvss121.toml")
+    catalogue = base / data.get("faults", "faults.toml")
+    cfg = DiagnosticsConfig(
+        estimator=_section(EstimatorConfig, data.get("estimator", {}), str(path), "estimator"),
+        criteria=TimingCriteria.from_toml(fmvss),
+        decisions=_section(DecisionConfig, data.get("decisions", {}), str(path), "decisions"),
+        evidence=_section(EvidenceConfig, data.get("evidence", {}), str(path), "evidence"),
+        ekf_update_every=int(data.get("ekf_update_every", 10)),
+        catalogue_path=str(catalogue))
+    if cfg.evidence.supply_kind not in ("auto", "reservoir", "regulated"):
+        raise ConfigError(f"{path}: [evidence] supply_kind must be auto, reservoir or regulated")
+    if cfg.ekf_update_every < 1:
+        raise ConfigError(f"{path}: ekf_update_every must be >= 1")
+    return cfg
+
+
+@dataclass(frozen=True)
+class ApplicationReport:
+    """One application with its evidence and the chamber's estimates after it.
+
+    Pressures [kPa gauge], times [s] (FMVSS 121 timing from the first movement of the
+    control), stroke [mm], leak [psi/min at 90 psig]. ``fit_*`` and ``leak_observed_*`` are
+    None when this application gave no such evidence (not rapid, too low, too short a hold,
+    a regulated supply). ``stroke_limit_mm``: the chamber's readjustment limit.
+    """
+
+    application: Application
+    stroke_mm: float
+    stroke_sigma_mm: float
+    flow_scale: float
+    flow_sigma: float
+    leak_psi_min: float
+    leak_sigma_psi_min: float
+    stroke_limit_mm: float
+    fit_stroke_mm: float | None = None
+    fit_flow_scale: float | None = None
+    fit_rms_kpa: float | None = None
+    leak_observed_psi_min: float | None = None
+    leak_observed_sigma: float | None = None
+    hold_s: float | None = None
+
+    @property
+    def t_ns(self) -> int:
+        return self.application.t_end_ns
+
+    @property
+    def chamber_id(self) -> str:
+        return self.application.chamber_id
+
+    def as_dict(self, t0_ns: int = 0) -> dict:
+        a = self.application
+        return {
+            "chamber": a.chamber_id,
+            "start_s": (a.t_start_ns - t0_ns) * 1e-9,
+            "end_s": (a.t_end_ns - t0_ns) * 1e-9,
+            "start_t_ns": a.t_start_ns, "end_t_ns": a.t_end_ns,
+            "peak_kpa": a.peak_kpa, "peak_psig": a.peak_kpa / _PSI_KPA,
+            "apply_time_s": a.apply_time_s, "apply_verdict": a.apply_verdict,
+            "release_time_s": a.release_time_s, "release_verdict": a.release_verdict,
+            "complete": a.complete,
+            "stroke_mm": self.stroke_mm, "stroke_sigma_mm": self.stroke_sigma_mm,
+            "stroke_limit_mm": self.stroke_limit_mm,
+            "flow_scale": self.flow_scale, "flow_sigma": self.flow_sigma,
+            "leak_psi_min": self.leak_psi_min, "leak_sigma_psi_min": self.leak_sigma_psi_min,
+            "fit_stroke_mm": self.fit_stroke_mm, "fit_flow_scale": self.fit_flow_scale,
+            "fit_rms_kpa": self.fit_rms_kpa,
+            "leak_observed_psi_min": self.leak_observed_psi_min,
+            "leak_observed_sigma": self.leak_observed_sigma, "hold_s": self.hold_s,
+        }
+
+
+class _Hold:
+    """Online straight-line fit of the supply over a steady hold window."""
+
+    __slots__ = ("t0", "f0", "p0", "n", "st", "stt", "sp", "stp", "spp", "sc", "t_last")
+
+    def __init__(self, t_s: float, force_n: float, chamber_kpa: float) -> None:
+        self.t0, self.f0, self.p0 = t_s, force_n, chamber_kpa
+        self.n = 0
+        self.st = self.stt = self.sp = self.stp = self.spp = self.sc = 0.0
+        self.t_last = t_s
+
+    def add(self, t_s: float, supply_kpa: float, chamber_kpa: float) -> None:
+        t = t_s - self.t0
+        self.n += 1
+        self.st += t
+        self.stt += t * t
+        self.sp += supply_kpa
+        self.stp += t * supply_kpa
+        self.spp += supply_kpa * supply_kpa
+        self.sc += chamber_kpa
+        self.t_last = t_s
+
+    def slope(self) -> tuple[float, float] | None:
+        """(slope [kPa/s], its 1-sigma) of the supply over the window, as
+        :func:`leakage.line_fit` gives it from the samples; None if too few."""
+        n = self.n
+        if n < 20:
+            return None
+        sxx = self.stt - self.st * self.st / n
+        if sxx <= 0.0:
+            return None
+        sxy = self.stp - self.st * self.sp / n
+        syy = self.spp - self.sp * self.sp / n
+        slope = sxy / sxx
+        s2 = max(max(syy - slope * sxy, 0.0) / max(n - 2, 1), QUANTUM_VARIANCE_KPA2)
+        return slope, math.sqrt(s2 / sxx)
+
+
+class _ChamberDiag:
+    """The diagnostics state of one chamber."""
+
+    def __init__(self, chamber, params, cfg: DiagnosticsConfig) -> None:
+        self.id = chamber.id
+        self.config = chamber
+        self.params = params
+        self.detector = ApplicationDetector(chamber.id, cfg.criteria)
+        self.est: ChamberEstimator | None = None
+        self.needs_resync = False
+        self.n_samples = 0
+        self.pre: deque = deque(maxlen=max(int(cfg.evidence.fit_pre_s * 2000), 4))
+        self.fit_buf: list[tuple] | None = None
+        self.app_start_ns: int | None = None
+        self.pre_supply_kpa: list[float] = []
+        self.hold: _Hold | None = None
+        self.best_hold: _Hold | None = None
+        # stuck sensor
+        self.stuck_value: float | None = None
+        self.stuck_pred: float = 0.0
+        self.stuck_moved = False
+        # NIS CUSUM
+        self.cusum = 0.0
+        self.stuck_pending = False
+        self.stale = False
+        self.oor_pending = False
+        self.last_estimate: Estimate | None = None
+        self.n_applications = 0
+        self.n_fits = 0
+        self.n_leak_obs = 0
+        self.reservoir_seen = False
+
+
+class Diagnostics:
+    """Estimates, applications and fault decisions for one vehicle (pure)."""
+
+    def __init__(self, vehicle: VehicleConfig, config: DiagnosticsConfig | None = None) -> None:
+        self.vehicle = vehicle
+        self.cfg = config or load_diagnostics_config()
+        self.catalogue = load_catalogue(self.cfg.catalogue_path or
+                                        config_dir() / "faults.toml")
+        self.faults = FaultManager(self.catalogue, tuple(c.id for c in vehicle.chambers))
+        self._p_atm = vehicle.model.flow.p_atm_pa
+        self._chambers = {c.id: _ChamberDiag(c, vehicle.model_for(c), self.cfg)
+                          for c in vehicle.chambers}
+        self._force_n = 0.0
+        self._plunger_mm = 0.0
+        self._supply_kpa: float | None = None
+        self._last_inputs: tuple | None = None
+        self._t0_ns: int | None = None
+        self._t_eval_ns: int | None = None
+        self._eval_period_ns = int(self.cfg.decisions.time_eval_period_s * 1e9)
+        self.edges: list[FaultEdge] = []
+        self.applications: list[ApplicationReport] = []
+        self.n_ekf_updates = 0
+        self.n_fit_runs = 0
+        d = self.catalogue
+        self._low_supply = [(code, d[code].threshold_psig * _PSI_KPA) for code in
+                            ("LOW_SUPPLY_PRESSURE", "LOW_SUPPLY_PRESSURE_CRITICAL")
+                            if code in d and d[code].threshold_psig is not None]
+
+    # ----------------------------------------------------------------- public
+    def consume(self, records: list) -> list:
+        """Process pipeline records in order; returns the diagnostics records they caused."""
+        out: list = []
+        for r in records:
+            kind = type(r)
+            if kind is ChamberEstimate:
+                self._on_chamber(r, out)
+            elif kind is TreadleSample:
+                self._on_treadle(r, out)
+            elif kind is PressureSample:
+                if r.kind == "supply":
+                    self._on_supply(r, out)
+            elif kind is HealthEvent:
+                self._on_event(r, out)
+            elif kind is HealthSnapshot:
+                self._eval_time(r.t_ns, out, force=True)
+        return out
+
+    def finish(self, t_ns: int | None = None) -> list:
+        """Close open applications at the end of a log (``complete`` False)."""
+        out: list = []
+        for cd in self._chambers.values():
+            t = t_ns if t_ns is not None else (cd.last_estimate.t_ns if cd.last_estimate
+                                               else None)
+            if t is None:
+                continue
+            app = cd.detector.flush(t)
+            if app is not None:
+                self._finish_application(cd, app, out)
+        return out
+
+    def estimates(self) -> dict[str, dict]:
+        """Per-chamber final estimates with sigma (leak at 90 psig, psi/min)."""
+        out = {}
+        for cid, cd in self._chambers.items():
+            if cd.est is None:
+                continue
+            p = cd.est.parameters()
+            out[cid] = {
+                "stroke_mm": p["stroke_mm"], "stroke_sigma_mm": p["stroke_sigma"],
+                "stroke_limit_mm": cd.config.stroke_limit_mm,
+                "leak_psi_min_at_90psi": p["leak_psi_min"],
+                "leak_sigma_psi_min": p["leak_sigma"],
+                "flow_scale": p["flow_scale"], "flow_sigma": p["flow_sigma"],
+                "applications": cd.n_applications, "stroke_fits": cd.n_fits,
+                "leak_observations": cd.n_leak_obs,
+                "leak_observable": cd.reservoir_seen,
+            }
+        return out
+
+    def summary(self) -> dict:
+        """``faults``, ``applications`` and per-chamber ``chambers`` estimates (JSON-ready);
+        times ``*_s`` from the first record seen."""
+        t0 = self._t0_ns or 0
+        faults: list[dict] = []
+        open_by_key: dict = {}
+        for e in self.edges:
+            key = (e.code, e.chamber_id)
+            if e.raised:
+                item = {"code": e.code, "chamber": e.chamber_id, "severity": e.severity,
+                        "spn": e.spn, "fmi": e.fmi, "description": e.description,
+                        "raised_at_s": (e.t_ns - t0) * 1e-9, "cleared_at_s": None,
+                        "detail": e.detail}
+                faults.append(item)
+                open_by_key[key] = item
+            elif key in open_by_key:
+                open_by_key.pop(key)["cleared_at_s"] = (e.t_ns - t0) * 1e-9
+        return {"faults": faults,
+                "applications": [a.as_dict(t0) for a in self.applications],
+                "chambers": self.estimates()}
+
+    # ----------------------------------------------------------------- inputs
+    def _first(self, t_ns: int) -> None:
+        if self._t0_ns is None:
+            self._t0_ns = t_ns
+
+    def _queue_inputs(self, t_ns: int) -> None:
+        supply_pa = self._p_atm + max(self._supply_kpa or 0.0, 0.0) * 1e3
+        key = (self._force_n, self._plunger_mm, supply_pa)
+        if key == self._last_inputs:
+            return
+        self._last_inputs = key
+        t_s = t_ns * 1e-9
+        for cd in self._chambers.values():
+            if cd.est is not None:
+                cd.est.set_inputs_at(t_s, self._force_n, self._plunger_mm * 1e-3, supply_pa)
+
+    def _on_treadle(self, s: TreadleSample, out: list) -> None:
+        self._first(s.t_ns)
+        self._force_n = s.pedal_force_n
+        self._plunger_mm = s.plunger_mm
+        self._queue_inputs(s.t_ns)
+        self._eval_time(s.t_ns, out)
+
+    def _on_supply(self, s: PressureSample, out: list) -> None:
+        self._first(s.t_ns)
+        self._supply_kpa = s.pressure_kpa
+        self._queue_inputs(s.t_ns)
+        fm = self.faults
+        for code, limit_kpa in self._low_supply:
+            edge = fm.observe_time(s.t_ns, code, None, s.pressure_kpa < limit_kpa,
+                                   f"supply {s.pressure_kpa / _PSI_KPA:.1f} psig")
+            if edge is not None:
+                self._edge(edge, out)
+
+    def _on_event(self, ev: HealthEvent, out: list) -> None:
+        cd = self._chambers.get(ev.source)
+        if ev.kind == "time_jump_back":
+            self.faults.restart_timers()
+            for c in self._chambers.values():
+                c.detector = ApplicationDetector(c.id, self.cfg.criteria)
+                c.fit_buf = None
+                c.hold = c.best_hold = None
+                c.needs_resync = True
+                c.stuck_value = None
+            self._t_eval_ns = None
+            return
+        if cd is None:
+            return
+        if ev.kind == "stale":
+            cd.stale = True
+        elif ev.kind == "fresh":
+            cd.stale = False
+        elif ev.kind == "out_of_range":
+            cd.oor_pending = True
+            edge = self.faults.observe_time(ev.t_ns, "SENSOR_OUT_OF_RANGE", cd.id, True,
+                                            ev.detail)
+            if edge is not None:
+                self._edge(edge, out)
+
+    # ---------------------------------------------------------------- chamber
+    def _on_chamber(self, e: ChamberEstimate, out: list) -> None:
+        t = e.t_ns
+        self._first(t)
+        cd = self._chambers.get(e.chamber_id)
+        if cd is None:
+            return
+        z = e.measured_kpa
+        supply_kpa = self._supply_kpa if self._supply_kpa is not None else e.supply_kpa
+        supply_pa = self._p_atm + max(supply_kpa, 0.0) * 1e3
+        t_s = t * 1e-9
+        # --- the filter
+        if cd.est is None:
+            cd.est = ChamberEstimator(cd.id, cd.params, self.cfg.estimator, t_s,
+                                      self._p_atm + max(z, 0.0) * 1e3)
+            cd.est.set_inputs_at(t_s, self._force_n, self._plunger_mm * 1e-3, supply_pa)
+        elif e.resynced or cd.needs_resync:
+            cd.est.resync(t_s, self._p_atm + max(z, 0.0) * 1e3)
+            cd.needs_resync = False
+        else:
+            cd.n_samples += 1
+            if cd.n_samples >= self.cfg.ekf_update_every:
+                cd.n_samples = 0
+                est = cd.est.update(t, z)
+                self.n_ekf_updates += 1
+                cd.last_estimate = est
+                out.append(est)
+                self._nis(cd, est, out)
+        # --- applications and their evidence
+        det = cd.detector
+        sample = (t_s, self._force_n, self._plunger_mm * 1e-3, supply_pa, z, supply_kpa)
+        app = det.update(t, self._force_n, self._plunger_mm, z)
+        if app is not None:
+            self._finish_application(cd, app, out)
+        start = det.start_ns
+        if start is None:
+            cd.pre.append(sample)
+            cd.app_start_ns = None
+        else:
+            if cd.app_start_ns != start:
+                self._start_application(cd, start)
+            self._collect(cd, sample, det.state == "applied")
+        # --- stuck sensor: the measurement frozen while the model moves
+        if cd.stuck_value is None or z != cd.stuck_value:
+            cd.stuck_value = z
+            cd.stuck_pred = e.predicted_kpa
+            cd.stuck_moved = False
+        elif abs(e.predicted_kpa - cd.stuck_pred) > self.cfg.decisions.stuck_min_model_change_kpa:
+            cd.stuck_moved = True
+        # (the debounce is only consulted while a condition or a raised fault needs it)
+        fm = self.faults
+        if cd.stuck_moved or cd.stuck_pending:
+            cd.stuck_pending = cd.stuck_moved or fm.is_active("SENSOR_STUCK", cd.id)
+            edge = fm.observe_time(t, "SENSOR_STUCK", cd.id, cd.stuck_moved,
+                                   f"chamber reads {z:.1f} kPa, model "
+                                   f"{e.predicted_kpa:.1f} kPa")
+            if edge is not None:
+                self._edge(edge, out)
+        if cd.oor_pending:
+            edge = fm.observe_time(t, "SENSOR_OUT_OF_RANGE", cd.id, False)
+            if edge is not None:
+                self._edge(edge, out)
+            cd.oor_pending = fm.is_active("SENSOR_OUT_OF_RANGE", cd.id)
+        self._eval_time(t, out)
+
+    def _start_application(self, cd: _ChamberDiag, start_ns: int) -> None:
+        cd.app_start_ns = start_ns
+        cd.fit_buf = list(cd.pre)
+        cd.pre_supply_kpa = [s[5] for s in cd.pre]
+        cd.pre.clear()
+        cd.hold = None
+        cd.best_hold = None
+
+    def _collect(self, cd: _ChamberDiag, sample: tuple, applied: bool) -> None:
+        ev = self.cfg.evidence
+        t_s = sample[0]
+        since = t_s - cd.app_start_ns * 1e-9
+        if cd.fit_buf is not None and since <= ev.fit_window_s:
+            cd.fit_buf.append(sample)
+        if not applied or since < ev.hold_settle_s:
+            return
+        force, z, supply_kpa = sample[1], sample[4], sample[5]
+        h = cd.hold
+        if (h is None or abs(force - h.f0) > ev.hold_force_band * max(h.f0, 1.0)
+                or abs(z - h.p0) > ev.hold_chamber_band_kpa):
+            if h is not None and (cd.best_hold is None or h.n > cd.best_hold.n):
+                cd.best_hold = h
+            h = cd.hold = _Hold(t_s, force, z)
+        h.add(t_s, supply_kpa, z)
+
+    # ------------------------------------------------------------ application
+    def _fit(self, cd: _ChamberDiag, app: Application) -> TransientFit | None:
+        ev = self.cfg.evidence
+        buf = cd.fit_buf
+        if (buf is None or not app.rapid_apply
+                or app.peak_kpa < ev.fit_min_peak_psig * _PSI_KPA or len(buf) < 10):
+            return None
+        if app.t_release_ns is not None:
+            t_rel = app.t_release_ns * 1e-9
+            buf = [s for s in buf if s[0] < t_rel]
+        if len(buf) < 10 or buf[-1][0] - app.t_start_ns * 1e-9 < ev.fit_min_window_s:
+            return None
+        arr = np.array(buf)
+        if arr[0, 4] > ev.fit_max_start_kpa:
+            return None
+        p = cd.est.parameters()
+        fit = fit_transient(cd.params, arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4],
+                            (p["stroke_mm"], p["flow_scale"]),
+                            (self.cfg.estimator.stroke_min_mm, self.cfg.estimator.stroke_max_mm),
+                            (self.cfg.estimator.flow_min, self.cfg.estimator.flow_max),
+                            leak_area_m2=cd.est.leak_area_m2, dt_s=ev.fit_dt_s)
+        self.n_fit_runs += fit.n_model_runs
+        return fit
+
+    def _leak(self, cd: _ChamberDiag):
+        ev = self.cfg.evidence
+        holds = [h for h in (cd.hold, cd.best_hold) if h is not None]
+        if not holds:
+            return None
+        h = max(holds, key=lambda x: x.n)
+        m = h.slope()
+        if m is None:
+            return None
+        slope, sigma = m
+        mean_supply = h.sp / h.n
+        mean_chamber = h.sc / h.n
+        if ev.supply_kind == "regulated":
+            return None
+        if ev.supply_kind == "auto":
+            if not supply_is_reservoir(np.array(cd.pre_supply_kpa), np.array([mean_supply]),
+                                       ev.reservoir_min_drop_kpa):
+                return None
+        cd.reservoir_seen = True
+        return leak_from_slope(cd.params, slope, sigma, h.t_last - h.t0, mean_chamber,
+                               min_hold_s=ev.hold_min_s)
+
+    def _finish_application(self, cd: _ChamberDiag, app: Application, out: list) -> None:
+        cd.n_applications += 1
+        fit = leak = None
+        if cd.est is not None:
+            fit = self._fit(cd, app)
+            if fit is not None:
+                ev = self.cfg.evidence
+                r = fit.cov + np.diag([ev.stroke_model_sigma_mm ** 2, ev.flow_model_sigma ** 2])
+                cd.est.observe((ek.X_STROKE, ek.X_FLOW),
+                               np.array([fit.stroke_mm, fit.flow_scale]), r)
+                cd.n_fits += 1
+            leak = self._leak(cd)
+            if leak is not None:
+                ev = self.cfg.evidence
+                cd.est.observe((ek.X_LEAK,), np.array([leak.rate_psi_min]),
+                               np.array([[leak.sigma_psi_min ** 2
+                                          + ev.leak_model_sigma_psi_min ** 2]]))
+                cd.n_leak_obs += 1
+        p = cd.est.parameters() if cd.est is not None else None
+        report = ApplicationReport(
+            application=app,
+            stroke_mm=p["stroke_mm"] if p else float("nan"),
+            stroke_sigma_mm=p["stroke_sigma"] if p else float("nan"),
+            flow_scale=p["flow_scale"] if p else float("nan"),
+            flow_sigma=p["flow_sigma"] if p else float("nan"),
+            leak_psi_min=p["leak_psi_min"] if p else float("nan"),
+            leak_sigma_psi_min=p["leak_sigma"] if p else float("nan"),
+            stroke_limit_mm=cd.config.stroke_limit_mm,
+            fit_stroke_mm=fit.stroke_mm if fit else None,
+            fit_flow_scale=fit.flow_scale if fit else None,
+            fit_rms_kpa=fit.rms_kpa if fit else None,
+            leak_observed_psi_min=leak.rate_psi_min if leak else None,
+            leak_observed_sigma=leak.sigma_psi_min if leak else None,
+            hold_s=leak.hold_s if leak else None)
+        self.applications.append(report)
+        out.append(report)
+        self._decide_application(cd, report, fit is not None, leak is not None, out)
+        cd.fit_buf = None
+        cd.hold = cd.best_hold = None
+
+    def _decide_application(self, cd: _ChamberDiag, rep: ApplicationReport, fitted: bool,
+                            leak_seen: bool, out: list) -> None:
+        d = self.cfg.decisions
+        fm = self.faults
+        t = rep.application.t_end_ns
+        k = d.k_sigma
+
+        def observe(code: str, failing: bool, detail: str) -> None:
+            if code not in self.catalogue:
+                return
+            edge = fm.observe_application(t, code, cd.id, failing, detail)
+            if edge is not None:
+                self._edge(edge, out)
+
+        if fitted:
+            s_sig = max(rep.stroke_sigma_mm, d.stroke_floor_mm)
+            limit = rep.stroke_limit_mm
+            active = fm.is_active("PUSHROD_OUT_OF_ADJUSTMENT", cd.id)
+            failing = rep.stroke_mm > limit if active else rep.stroke_mm - k * s_sig > limit
+            observe("PUSHROD_OUT_OF_ADJUSTMENT", failing,
+                    f"stroke {rep.stroke_mm:.1f} +- {s_sig:.1f} mm, limit {limit:.1f} mm")
+            f_sig = max(rep.flow_sigma, d.flow_floor)
+            active = fm.is_active("RESTRICTED_FLOW", cd.id)
+            lim = d.restricted_flow_limit
+            failing = rep.flow_scale < lim if active else rep.flow_scale + k * f_sig < lim
+            observe("RESTRICTED_FLOW", failing,
+                    f"flow scale {rep.flow_scale:.2f} +- {f_sig:.2f}, limit {lim:.2f}")
+        if leak_seen:
+            l_sig = max(rep.leak_sigma_psi_min, d.leak_floor_psi_min)
+            active = fm.is_active("LEAK", cd.id)
+            lim = d.leak_limit_psi_min
+            failing = rep.leak_psi_min > lim if active else rep.leak_psi_min - k * l_sig > lim
+            observe("LEAK", failing, f"applied leakage {rep.leak_psi_min:.1f} +- "
+                                     f"{l_sig:.1f} psi/min at 90 psi, limit {lim:.1f}")
+        a = rep.application
+        if a.apply_verdict != "n/a":
+            observe("SLOW_APPLY", a.apply_verdict == "fail",
+                    f"apply {a.apply_time_s:.3f} s")
+        if a.release_verdict != "n/a":
+            observe("SLOW_RELEASE", a.release_verdict == "fail",
+                    f"release {a.release_time_s:.3f} s")
+
+    # ------------------------------------------------------------------- time
+    def _nis(self, cd: _ChamberDiag, est: Estimate, out: list) -> None:
+        d = self.cfg.decisions
+        cd.cusum = max(0.0, cd.cusum + est.nis - d.nis_cusum_drift)
+        condition = (cd.cusum > d.nis_cusum_threshold
+                     and not self.faults.any_active(cd.id, EXPLAINING))
+        edge = self.faults.observe_time(est.t_ns, "MODEL_MISMATCH", cd.id, condition,
+                                        f"NIS CUSUM {cd.cusum:.0f}")
+        if edge is not None:
+            self._edge(edge, out)
+
+    def _eval_time(self, t_ns: int, out: list, force: bool = False) -> None:
+        """Time-evidence conditions that need the clock to move (stale sensors)."""
+        if not force and self._t_eval_ns is not None and t_ns - self._t_eval_ns < \
+                self._eval_period_ns:
+            return
+        self._t_eval_ns = t_ns
+        for cd in self._chambers.values():
+            edge = self.faults.observe_time(t_ns, "SENSOR_STALE", cd.id, cd.stale,
+                                            "no chamber pressure frames")
+            if edge is not None:
+                self._edge(edge, out)
+
+    def _edge(self, edge: FaultEdge, out: list) -> None:
+        self.edges.append(edge)
+        out.append(edge)
