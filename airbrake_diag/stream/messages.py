@@ -39,7 +39,8 @@ DEFAULT_SAMPLE_RATE_HZ = 25.0
 MESSAGE_SCHEMA: dict = json.loads(
     resources.files(__package__).joinpath("schema.json").read_text(encoding="utf-8"))
 
-_NS_S = 1e-9
+#: Nanoseconds per second: t_ns / 1e9 is the correctly rounded t_s (t_ns * 1e-9 is not).
+_NS_PER_S = 1e9
 
 
 class StreamError(AirbrakeDiagError):
@@ -78,7 +79,7 @@ def _num(x: float | None) -> float | None:
 
 def _time(t_ns: int) -> tuple[int, float]:
     t_ns = int(t_ns)
-    return t_ns, t_ns * _NS_S
+    return t_ns, t_ns / _NS_PER_S
 
 
 def fault_message(edge: FaultEdge) -> dict[str, Any]:
@@ -107,8 +108,8 @@ def application_message(app: Application, report: Any = None) -> dict[str, Any]:
     evidence = None if report is None else {
         name: _num(getattr(report, name, None)) for name in EVIDENCE_FIELDS}
     return {"type": "application", "version": STREAM_VERSION, "t_ns": t_ns, "t_s": t_s,
-            "chamber_id": str(app.chamber_id), "t_start_s": app.t_start_ns * _NS_S,
-            "t_release_s": None if app.t_release_ns is None else app.t_release_ns * _NS_S,
+            "chamber_id": str(app.chamber_id), "t_start_s": app.t_start_ns / _NS_PER_S,
+            "t_release_s": None if app.t_release_ns is None else app.t_release_ns / _NS_PER_S,
             "t_end_s": t_s, "peak_kpa": _num(app.peak_kpa),
             "peak_force_n": _num(app.peak_force_n),
             "apply_threshold_kpa": _num(app.apply_threshold_kpa),
