@@ -392,3 +392,22 @@ def test_a_slow_reader_is_told_what_it_missed():
         hub.stop()
     assert dropped > 0 and seen + dropped == n
     assert stats["client_drops"] == dropped
+
+
+def test_the_diagnostics_application_report_goes_out_with_its_evidence(hub):
+    """The diagnostics engine's ApplicationReport (an Application plus the estimates after
+    it) is streamed as an ``application`` message with ``evidence``."""
+    from airbrake_diag.diagnostics.engine import ApplicationReport
+
+    report = ApplicationReport(application(20_000_000_000), stroke_mm=55.2, stroke_sigma_mm=1.1,
+                               flow_scale=0.97, flow_sigma=0.02, leak_psi_min=0.4,
+                               leak_sigma_psi_min=0.3, stroke_limit_mm=50.8)
+    with open_client(hub.url) as ws:
+        receive(ws)
+        wait_for(lambda: hub.stats()["clients"] == 1, what="the client")
+        assert hub.publish(report)
+        msg = receive(ws)
+    assert msg["type"] == "application" and msg["t_s"] == 20.0
+    assert msg["evidence"] == {"stroke_mm": 55.2, "stroke_sigma_mm": 1.1,
+                               "stroke_limit_mm": 50.8, "flow_scale": 0.97, "flow_sigma": 0.02,
+                               "leak_psi_min": 0.4, "leak_sigma_psi_min": 0.3}
