@@ -29,6 +29,17 @@ class ValvePhase(IntEnum):
 
 _PHASES = {int(p): p for p in ValvePhase}
 _LABELS = {p: p.name.lower() for p in ValvePhase}
+_LABEL_OF = {int(p): p.name.lower() for p in ValvePhase}
+
+_advance_queued = kernel.advance_queued
+# slots of the work vector the hot path reads and writes
+_T, _T_END, _DT, _N_PEND = kernel.W_T, kernel.W_T_END, kernel.W_DT, kernel.W_N_PEND
+_HELD, _PEND_T, _PEND_IN = kernel.W_HELD, kernel.W_PEND_T, kernel.W_PEND_IN
+_PB = kernel.W_STATE + kernel.S_PB
+_PRES = kernel.W_STATE + kernel.S_PRES
+_PHASE = kernel.W_STATE + kernel.S_PHASE
+_XB = kernel.W_DIAG + kernel.D_XB
+_CPHASE = kernel.W_DIAG + kernel.D_CPHASE
 
 
 @dataclass(frozen=True)
@@ -85,36 +96,80 @@ class BrakeModel:
                  supply_pa: float | None = None) -> None:
         self.params = params
         self._prm = params.kernel_vector()
-        self._dt = params.numerics.dt_s
         self._p_atm = params.flow.p_atm_pa
         self._reservoir = params.supply.mode == "reservoir"
+        # the whole mutable state in one vector (kernel.W_* layout): advancing is one compiled
+        # call of two arguments; the arrays below are views of it, and the memoryview reads
+        # and writes its slots as Python floats (cheaper than numpy scalars)
+        w = np.zeros(kernel.W_SIZE)
+        self._w = w
+        self._mv = memoryview(w)
+        self._state = w[kernel.W_STATE:kernel.W_STATE + kernel.N_STATE]
+        self._diag = w[kernel.W_DIAG:kernel.W_DIAG + kernel.N_DIAG]
+        #: accumulated port masses [kg]: primary inlet, exhaust, leak; secondary inlet,
+        #: exhaust, leak (positive into the chamber)
+        self.port_mass_kg = w[kernel.W_MASS:kernel.W_MASS + 6]
+        # held inputs F_p [N], x_p [m], regulated P_s [Pa abs]
+        self._held = w[kernel.W_HELD:kernel.W_HELD + 3]
+        # queued input changes (set_inputs_at), integrated by the next advance_to
+        self._pend_t = w[kernel.W_PEND_T:kernel.W_PEND_T + kernel.QUEUE_LEN]
+        self._pend_in = w[kernel.W_PEND_IN:kernel.W_SIZE].reshape(kernel.QUEUE_LEN, 3)
+        self._mv[kernel.W_DT] = params.numerics.dt_s
         self.t_s = float(t0_s)
         p0 = self._p_atm if chamber_pa is None else float(chamber_pa)
         if self._reservoir:
             p_res = params.supply.reservoir_initial_pa if supply_pa is None else float(supply_pa)
         else:
             p_res = self._p_atm
-        self._state = np.zeros(kernel.N_STATE)
         self._state[kernel.S_PB] = p0
         self._state[kernel.S_PSD] = p0
         self._state[kernel.S_PRES] = p_res
         self._state[kernel.S_COMP] = 0.0
-        self._diag = np.zeros(kernel.N_DIAG)
-        #: accumulated port masses [kg]: primary inlet, exhaust, leak; secondary inlet,
-        #: exhaust, leak (positive into the chamber)
-        self.port_mass_kg = np.zeros(6)
         self.steps = 0
         self._f_p = 0.0
         self._x_p = 0.0
         self._p_supply = p_res if self._reservoir else (
             self._p_atm if supply_pa is None else float(supply_pa))
         self._state[kernel.S_XPE] = 0.0
-        # queued input changes (set_inputs_at), integrated by the next advance_to
-        self._pend_t = np.empty(64)
-        self._pend_in = np.empty((64, 3))
-        self._n_pend = 0
-        self._held = np.empty(3)
         self._refresh_phase()
+
+    # ------------------------------------------------------------ work vector
+    @property
+    def t_s(self) -> float:
+        """Model time [s]."""
+        return self._mv[kernel.W_T]
+
+    @t_s.setter
+    def t_s(self, value: float) -> None:
+        self._mv[kernel.W_T] = float(value)
+
+    @property
+    def _f_p(self) -> float:
+        return self._mv[kernel.W_HELD]
+
+    @_f_p.setter
+    def _f_p(self, value: float) -> None:
+        self._mv[kernel.W_HELD] = float(value)
+
+    @property
+    def _x_p(self) -> float:
+        return self._mv[kernel.W_HELD + 1]
+
+    @_x_p.setter
+    def _x_p(self, value: float) -> None:
+        self._mv[kernel.W_HELD + 1] = float(value)
+
+    @property
+    def _p_supply(self) -> float:
+        return self._mv[kernel.W_HELD + 2]
+
+    @_p_supply.setter
+    def _p_supply(self, value: float) -> None:
+        self._mv[kernel.W_HELD + 2] = float(value)
+
+    @property
+    def _n_pend(self) -> int:
+        return int(self._mv[kernel.W_N_PEND])
 
     # ------------------------------------------------------------------ inputs
     def set_inputs(self, pedal_force_n: float, plunger_m: float,
@@ -126,11 +181,14 @@ class BrakeModel:
         nothing is evaluated until the next step, so :attr:`valve_phase` and the flows keep
         describing the last step (the daemon sets inputs once per frame).
         """
-        self._flush()
-        self._f_p = float(pedal_force_n)
-        self._x_p = float(plunger_m)
+        mv = self._mv
+        n = int(mv[_N_PEND])
+        if n:  # the queued changes first, up to the last one
+            self.advance_to(mv[_PEND_T + n - 1])
+        mv[_HELD] = float(pedal_force_n)
+        mv[_HELD + 1] = float(plunger_m)
         if supply_pa is not None:
-            self._p_supply = float(supply_pa)
+            mv[_HELD + 2] = float(supply_pa)
 
     def set_inputs_at(self, t_s: float, pedal_force_n: float, plunger_m: float,
                       supply_pa: float) -> None:
@@ -140,71 +198,47 @@ class BrakeModel:
         changes are integrated in one compiled call by the next :meth:`advance_to`. A time at
         or before the model's own sets the inputs at once.
         """
+        mv = self._mv
         t_s = float(t_s)
-        if t_s <= self.t_s and self._n_pend == 0:
-            self.set_inputs(pedal_force_n, plunger_m, supply_pa)
-            return
-        if self._n_pend == len(self._pend_t) or (
-                self._n_pend and t_s < self._pend_t[self._n_pend - 1]):
+        k = int(mv[_N_PEND])
+        if k == 0:
+            if t_s <= mv[_T]:
+                self.set_inputs(pedal_force_n, plunger_m, supply_pa)
+                return
+        elif k == kernel.QUEUE_LEN or t_s < mv[_PEND_T + k - 1]:
             self.advance_to(t_s)
             self.set_inputs(pedal_force_n, plunger_m, supply_pa)
             return
-        k = self._n_pend
-        self._pend_t[k] = t_s
-        row = self._pend_in[k]
-        row[0] = pedal_force_n
-        row[1] = plunger_m
-        row[2] = supply_pa
-        self._n_pend = k + 1
-
-    def _flush(self) -> None:
-        """Integrate queued input changes (see :meth:`set_inputs_at`) up to the last one."""
-        if self._n_pend:
-            self.advance_to(float(self._pend_t[self._n_pend - 1]))
+        mv[_PEND_T + k] = t_s
+        j = _PEND_IN + 3 * k
+        mv[j] = pedal_force_n
+        mv[j + 1] = plunger_m
+        mv[j + 2] = supply_pa
+        mv[_N_PEND] = k + 1
 
     # ----------------------------------------------------------------- advance
     def advance_to(self, t_s: float) -> int:
         """Integrate to time ``t_s`` [s] with the held inputs; returns the RK4 steps taken.
 
-        A time earlier than the model's own is a no-op (returns 0): the caller decides what a
-        backwards timestamp means.
+        Queued input changes (:meth:`set_inputs_at`) due by ``t_s`` take effect at their
+        times. A time earlier than the model's own is a no-op (returns 0): the caller decides
+        what a backwards timestamp means.
         """
-        t_s = float(t_s)
-        if self._n_pend:
-            n_use = int(np.searchsorted(self._pend_t[:self._n_pend], t_s, side="right"))
-            if n_use:
-                held = self._held
-                held[0], held[1], held[2] = self._f_p, self._x_p, self._p_supply
-                end = max(t_s, self.t_s)
-                n = kernel.advance_schedule(self._state, self._pend_t, self._pend_in, n_use,
-                                            held, self.t_s, end, self._dt, self._prm,
-                                            self._diag, self.port_mass_kg)
-                self._f_p, self._x_p, self._p_supply = (float(held[0]), float(held[1]),
-                                                        float(held[2]))
-                rest = self._n_pend - n_use
-                if rest:
-                    self._pend_t[:rest] = self._pend_t[n_use:self._n_pend]
-                    self._pend_in[:rest] = self._pend_in[n_use:self._n_pend]
-                self._n_pend = rest
-                self.t_s = end
-                self.steps += n
-                return n
-        span = t_s - self.t_s
-        if span <= 0.0:
-            return 0
-        n = kernel.advance(self._state, self._f_p, self._x_p, self._p_supply, span, self._dt,
-                           self._prm, self._diag, self.port_mass_kg)
-        self.t_s = t_s
+        self._mv[_T_END] = t_s
+        n = _advance_queued(self._w, self._prm)
         self.steps += n
         return n
 
     def resync(self, t_s: float, chamber_pa: float) -> None:
         """Jump to time ``t_s`` [s] without integrating and take the chamber pressure
         ``chamber_pa`` [Pa abs] from a measurement (after a data gap or a clock jump)."""
-        if self._n_pend:  # inputs queued before the jump take effect at once, unintegrated
-            last = self._pend_in[self._n_pend - 1]
-            self._n_pend = 0
-            self.set_inputs(last[0], last[1], last[2])
+        mv = self._mv
+        n = int(mv[_N_PEND])
+        if n:  # inputs queued before the jump take effect at once, unintegrated
+            j = _PEND_IN + 3 * (n - 1)
+            last = (mv[j], mv[j + 1], mv[j + 2])
+            mv[_N_PEND] = 0
+            self.set_inputs(*last)
         self.t_s = float(t_s)
         self.reset_chamber(chamber_pa)
 
@@ -235,7 +269,7 @@ class BrakeModel:
     @property
     def chamber_pa(self) -> float:
         """Primary chamber pressure P_b [Pa abs]."""
-        return float(self._state[kernel.S_PB])
+        return self._mv[_PB]
 
     @property
     def secondary_chamber_pa(self) -> float:
@@ -245,22 +279,27 @@ class BrakeModel:
     @property
     def supply_pa(self) -> float:
         """Supply pressure P_s [Pa abs] feeding the valve (reservoir or regulated)."""
-        return float(self._state[kernel.S_PRES]) if self._reservoir else self._p_supply
+        return self._mv[_PRES] if self._reservoir else self._mv[_HELD + 2]
 
     @property
     def pushrod_m(self) -> float:
         """Push-rod stroke x_b [m], (4.58)."""
-        return float(self._diag[kernel.D_XB])
+        return self._mv[_XB]
 
     @property
     def chamber_phase(self) -> int:
         """Chamber volume phase of (4.55): 1 before push-out, 2 stroking, 3 at shoe contact."""
-        return int(self._diag[kernel.D_CPHASE])
+        return int(self._mv[_CPHASE])
 
     @property
     def valve_phase(self) -> ValvePhase:
         """Primary valve phase at the end of the last step."""
-        return _PHASES[int(self._state[kernel.S_PHASE])]
+        return _PHASES[int(self._mv[_PHASE])]
+
+    @property
+    def valve_phase_label(self) -> str:
+        """:attr:`valve_phase` as its label (``"apply"``, ``"hold"``, ``"exhaust"``)."""
+        return _LABEL_OF[int(self._mv[_PHASE])]
 
     @property
     def secondary_valve_phase(self) -> ValvePhase:
@@ -314,7 +353,7 @@ class BrakeModel:
         ps = np.ascontiguousarray(supply_pa, dtype=np.float64)
         self.set_inputs(f[0], x[0], ps[0])
         out = np.empty((len(t), len(kernel.SERIES_COLUMNS)))
-        self.steps += kernel.simulate_series(self._state, t, f, x, ps, self._dt, self._prm,
+        self.steps += kernel.simulate_series(self._state, t, f, x, ps, self._mv[_DT], self._prm,
                                              self._diag, self.port_mass_kg, out)
         self.t_s = float(t[-1])
         self.set_inputs(f[-1], x[-1], ps[-1])

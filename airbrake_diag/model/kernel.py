@@ -631,3 +631,82 @@ def simulate_series(state, t_s, f_p_n, x_p_m, p_supply_pa, dt, prm, diag, mass, 
         out[i, C_XIN] = diag[D_XIN]
         out[i, C_XEX] = diag[D_XEX]
     return steps
+
+
+# ------------------------------------------------------------------ the lockstep work vector
+#: Input changes a model can queue (:meth:`~airbrake_diag.model.brake.BrakeModel.set_inputs_at`)
+#: before it integrates them.
+QUEUE_LEN = 64
+#: Layout of the work vector of :func:`advance_queued`. A ``BrakeModel`` keeps its whole
+#: mutable state in one float64 vector (state, diagnostics, port masses, held inputs, time,
+#: the input queue) so that advancing it is one compiled call with two arguments: numba's
+#: dispatch costs ~0.1 us per argument, and the lockstep pipeline advances at every chamber
+#: frame.
+W_STATE = 0
+W_DIAG = W_STATE + N_STATE
+W_MASS = W_DIAG + N_DIAG         # port masses [kg], as ``mass_in`` of :func:`advance`
+W_HELD = W_MASS + 6              # held inputs: F_p [N], x_p [m], regulated P_s [Pa abs]
+W_T = W_HELD + 3                 # model time [s]
+W_T_END = W_T + 1                # time to advance to [s]
+W_DT = W_T_END + 1               # RK4 step [s]
+W_N_PEND = W_DT + 1              # number of queued input changes
+W_PEND_T = W_N_PEND + 1          # their times [s], non-decreasing
+W_PEND_IN = W_PEND_T + QUEUE_LEN  # their inputs, 3 per change in the order of the held ones
+W_SIZE = W_PEND_IN + 3 * QUEUE_LEN
+
+
+@_jit
+def advance_queued(w, prm):
+    """Advance the model in work vector ``w`` (layout ``W_*``) to ``w[W_T_END]`` [s].
+
+    The queued input changes due by then take effect at their times (as
+    :func:`advance_schedule` does), the rest stay queued; with none due, the held inputs
+    apply over the whole span (as :func:`advance`). A time before the model's own with
+    nothing due is a no-op. Updates the model time, the held inputs and the queue in ``w``;
+    returns the number of RK4 steps.
+    """
+    state = w[W_STATE:W_STATE + N_STATE]
+    diag = w[W_DIAG:W_DIAG + N_DIAG]
+    mass = w[W_MASS:W_MASS + 6]
+    t_now = w[W_T]
+    t_end = w[W_T_END]
+    dt = w[W_DT]
+    n_pend = int(w[W_N_PEND])
+    n_use = 0
+    while n_use < n_pend and w[W_PEND_T + n_use] <= t_end:
+        n_use += 1
+    if n_use == 0:
+        span = t_end - t_now
+        if span <= 0.0:
+            return 0
+        steps = advance(state, w[W_HELD], w[W_HELD + 1], w[W_HELD + 2], span, dt, prm, diag,
+                        mass)
+        w[W_T] = t_end
+        return steps
+    end = t_end if t_end >= t_now else t_now
+    steps = 0
+    t = t_now
+    for k in range(n_use):
+        tk = w[W_PEND_T + k]
+        if tk > t:
+            steps += advance(state, w[W_HELD], w[W_HELD + 1], w[W_HELD + 2], tk - t, dt, prm,
+                             diag, mass)
+            t = tk
+        j = W_PEND_IN + 3 * k
+        w[W_HELD] = w[j]
+        w[W_HELD + 1] = w[j + 1]
+        w[W_HELD + 2] = w[j + 2]
+    if end > t:
+        steps += advance(state, w[W_HELD], w[W_HELD + 1], w[W_HELD + 2], end - t, dt, prm,
+                         diag, mass)
+    rest = n_pend - n_use
+    for k in range(rest):
+        w[W_PEND_T + k] = w[W_PEND_T + n_use + k]
+        j = W_PEND_IN + 3 * k
+        i = W_PEND_IN + 3 * (n_use + k)
+        w[j] = w[i]
+        w[j + 1] = w[i + 1]
+        w[j + 2] = w[i + 2]
+    w[W_N_PEND] = rest
+    w[W_T] = end
+    return steps
