@@ -20,6 +20,13 @@ predicted. Rules for imperfect input:
 * counter jumps count lost frames; values outside the configured plausible range are counted
   as out of range and not used; J1939 not-available values are counted and not used;
 * error frames and bus-off are counted and reported.
+
+Speed: :meth:`Pipeline.step` takes a steady-state shortcut for the common frame (one of our
+messages from a configured, fresh source, in order, the next counter, a plausible value, no
+timeout due, the model running) with the decoding inlined (:class:`FastLayout`); every other
+frame goes through :meth:`Pipeline.step_reference`, the plain composition of the rules above.
+The two give the same records for any frames (``tests/test_pipeline_fastpath.py`` holds them
+to it on every replay log and on adversarial input).
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from airbrake_diag.canbus.codec import DecodeProblem, FrameCodec
+from airbrake_diag.canbus.codec import DecodeProblem, FastLayout, FrameCodec
 from airbrake_diag.model import BrakeModel
 from airbrake_diag.records import (
     ChamberEstimate,
@@ -98,6 +105,12 @@ class _Chamber:
         self.p_atm = p_atm
 
 
+#: Route cache entries kept per pipeline (a bus may carry any number of foreign identifiers).
+MAX_ROUTES = 1024
+_UNSEEN = object()
+_TREADLE, _CHAMBER, _SUPPLY = 0, 1, 2
+
+
 class Pipeline:
     """Decode, lockstep model and health for one vehicle. Pure: time is in the data."""
 
@@ -129,6 +142,10 @@ class Pipeline:
         self._t_model_ns: int | None = None
         self._next_snapshot_ns: int | None = None
         self._window_start_ns: int | None = None
+        # steady-state shortcut of step(): the routes of the arbitration ids seen so far, and
+        # a time at or before which no source can time out (<= the true earliest deadline)
+        self._routes: dict[int, tuple | None] = {}
+        self._deadline_ns: float = -math.inf
 
     # ------------------------------------------------------------------ public
     @property
@@ -137,7 +154,35 @@ class Pipeline:
         return not self._treadle.stale and not self._supply.stale
 
     def step(self, frame: RawFrame) -> list:
-        """Process one frame; returns the records it produced, in order."""
+        """Process one frame; returns the records it produced, in order.
+
+        The same records as :meth:`step_reference`; the common frame takes a shortcut.
+        """
+        t = frame.t_ns
+        t_last = self._t_last_ns
+        if (t_last is None or frame.is_error or frame.is_remote or not frame.is_extended
+                or t < t_last - BACKWARD_JUMP_S * 1e9
+                or (t > self._deadline_ns and t > self._refresh_deadline())):
+            return self._step_slow(frame)
+        route = self._routes.get(frame.arbitration_id, _UNSEEN)
+        if route is _UNSEEN:
+            route = self._route(frame.arbitration_id)
+        data = frame.data
+        if route is None or len(data) != 8:
+            return self._step_slow(frame)
+        out = route[0](t, data, int.from_bytes(data, "little"), route)
+        if out is None:
+            return self._step_slow(frame)
+        if t > t_last:
+            self._t_last_ns = t
+        nxt = self._next_snapshot_ns
+        if nxt is None or t >= nxt:
+            self._maybe_snapshot(t, out)
+        return out
+
+    def step_reference(self, frame: RawFrame) -> list:
+        """Process one frame by the plain rules (module docstring), without the shortcut of
+        :meth:`step`: the specification :meth:`step` is tested against."""
         out: list = []
         t = frame.t_ns
         self.counters["frames"] += 1
@@ -172,6 +217,7 @@ class Pipeline:
             return out
         self._check_timeouts(t_ns, out)
         self._maybe_snapshot(t_ns, out)
+        self._refresh_deadline()
         return out
 
     def run(self, frames: Iterable[RawFrame]) -> list:
@@ -189,6 +235,137 @@ class Pipeline:
             rates_hz={s.name: s.rate_hz for s in self._sources},
             stale=tuple(s.name for s in self._sources if s.stale),
             residual_rms_kpa=rms)
+
+    # ------------------------------------------------------ the steady-state shortcut
+    def _step_slow(self, frame: RawFrame) -> list:
+        out = self.step_reference(frame)
+        self._refresh_deadline()
+        return out
+
+    def _refresh_deadline(self) -> float:
+        """The earliest time [ns] after which a fresh source times out (inf if none)."""
+        d = math.inf
+        for src in self._sources:
+            if not src.stale and src.last_t_ns is not None:
+                d = min(d, src.last_t_ns + src.timeout_ns)
+        self._deadline_ns = d
+        return d
+
+    def _route(self, arbitration_id: int) -> tuple | None:
+        """The shortcut of frames with ``arbitration_id`` (cached): (handler, source, values
+        and counter of its FastLayout, ...); None if there is none."""
+        layout: FastLayout | None = self.codec.fast_layout(arbitration_id)
+        route: tuple | None = None
+        if layout is not None:
+            counter = layout.counter
+            if layout.kind == "treadle":
+                route = (self._fast_treadle, self._treadle, *layout.values[0],
+                         *layout.values[1], *counter, layout.source_address)
+            elif layout.kind == "supply":
+                route = (self._fast_supply, self._supply, *layout.values[0], *counter,
+                         layout.source_address)
+            else:
+                route = (self._fast_chamber, self._chamber_src[layout.chamber_id],
+                         *layout.values[0], *counter, layout.source_address,
+                         self._chambers[layout.chamber_id], layout.chamber_id)
+        if len(self._routes) < MAX_ROUTES:
+            self._routes[arbitration_id] = route
+        return route
+
+    # The handlers below return the frame's records, or None (having changed nothing) when the
+    # frame is not the common case; step() then hands it to step_reference(). Each is the
+    # inlined composition of codec.decode, _on_*, _accept for its common case.
+    @staticmethod
+    def _in_sequence(src: _Source, t: int, counter: int, data: bytes) -> bool:
+        """_accept would take the sample without an event."""
+        if src.stale or src.last_t_ns is None or t < src.last_t_ns:
+            return False
+        last = src.last_counter
+        if last is not None:
+            if counter == last and data == src.last_data:
+                return False
+            gap = (counter - last) % 251 - 1
+            if 0 < gap < 125:
+                return False
+        return True
+
+    def _fast_treadle(self, t: int, data: bytes, payload: int, route: tuple) -> list | None:
+        (_, src, f_at, f_mask, f_na, f_scale, f_off, x_at, x_mask, x_na, x_scale, x_off,
+         c_at, c_mask, sa) = route
+        raw_f = (payload >> f_at) & f_mask
+        raw_x = (payload >> x_at) & x_mask
+        if raw_f >= f_na or raw_x >= x_na:
+            return None
+        force = raw_f * f_scale + f_off
+        plunger = raw_x * x_scale + x_off
+        counter = (payload >> c_at) & c_mask
+        if not (0.0 <= force <= self._max_force and 0.0 <= plunger <= self._max_plunger
+                and self._in_sequence(src, t, counter, data)):
+            return None
+        c = self.counters
+        c["frames"] += 1
+        c["treadle"] += 1
+        src.last_t_ns = t
+        src.last_counter = counter
+        src.last_data = data
+        src.window_count += 1
+        out = [TreadleSample(t, sa, force, plunger, counter)]
+        self._force_n = force
+        self._plunger_m = plunger * 1e-3
+        self._set_inputs(t, not self._supply.stale)
+        return out
+
+    def _fast_supply(self, t: int, data: bytes, payload: int, route: tuple) -> list | None:
+        _, src, p_at, p_mask, p_na, p_scale, p_off, c_at, c_mask, sa = route
+        raw = (payload >> p_at) & p_mask
+        if raw >= p_na:
+            return None
+        p = raw * p_scale + p_off
+        counter = (payload >> c_at) & c_mask
+        if not (self._lo_kpa <= p <= self._hi_kpa and self._in_sequence(src, t, counter, data)):
+            return None
+        c = self.counters
+        c["frames"] += 1
+        c["supply"] += 1
+        src.last_t_ns = t
+        src.last_counter = counter
+        src.last_data = data
+        src.window_count += 1
+        out = [PressureSample(t, sa, "supply", None, p, counter)]
+        self._supply_pa = self._p_atm + max(p, 0.0) * 1e3
+        self._set_inputs(t, not self._treadle.stale)
+        return out
+
+    def _fast_chamber(self, t: int, data: bytes, payload: int, route: tuple) -> list | None:
+        _, src, p_at, p_mask, p_na, p_scale, p_off, c_at, c_mask, sa, ch, cid = route
+        raw = (payload >> p_at) & p_mask
+        if raw >= p_na:
+            return None
+        p = raw * p_scale + p_off
+        counter = (payload >> c_at) & c_mask
+        if (ch.needs_resync or self._treadle.stale or self._supply.stale
+                or not self._lo_kpa <= p <= self._hi_kpa
+                or not self._in_sequence(src, t, counter, data)):
+            return None
+        c = self.counters
+        c["frames"] += 1
+        c["chamber"] += 1
+        src.last_t_ns = t
+        src.last_counter = counter
+        src.last_data = data
+        src.window_count += 1
+        sample = PressureSample(t, sa, "chamber", cid, p, counter)
+        self._advance_models(t)
+        model = ch.model
+        p_atm = ch.p_atm
+        predicted_kpa = (model.chamber_pa - p_atm) * 1e-3
+        residual = p - predicted_kpa
+        ch.sum_sq += residual * residual
+        ch.n_res += 1
+        return [sample, ChamberEstimate(
+            t, cid, p, predicted_kpa, residual, model.pushrod_m * 1e3,
+            model.valve_phase_label, model.chamber_phase, (model.supply_pa - p_atm) * 1e-3,
+            False)]
 
     # ----------------------------------------------------------------- sources
     def _accept(self, src: _Source, t: int, counter: int | None, data: bytes,

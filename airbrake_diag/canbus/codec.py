@@ -68,6 +68,43 @@ class _Field:
 Decoded = TreadleSample | PressureSample | DecodeProblem | None
 
 
+@dataclass(frozen=True, slots=True)
+class FastLayout:
+    """How :meth:`FrameCodec.decode` decodes an 8-byte frame of one arbitration id, for
+    callers that inline it (the pipeline's steady-state path).
+
+    Only for one of our messages from its configured source whose signals are all
+    little-endian unsigned (:meth:`FrameCodec.fast_layout`). With ``payload`` the 8 data bytes
+    as a little-endian integer, value ``k`` is ``raw = (payload >> start) & mask``, not
+    available if ``raw >= na_limit``, else ``raw * scale + offset``; the counter is
+    ``(payload >> start) & mask``.
+
+    Attributes
+    ----------
+    kind : "treadle" (values: pedal force [N], plunger [mm]), "chamber" or "supply" (value:
+        pressure [kPa gauge]).
+    source_address : the sender.
+    chamber_id : the configured chamber (None unless ``kind == "chamber"``).
+    values : ``(start, mask, na_limit, scale, offset)`` per value signal, in that order.
+    counter : ``(start, mask)`` of the message counter.
+    """
+
+    kind: str
+    source_address: int
+    chamber_id: str | None
+    values: tuple[tuple[int, int, int, float, float], ...]
+    counter: tuple[int, int]
+
+
+def _na_limit(field: _Field) -> int:
+    """The smallest raw value :func:`j1939.not_available` flags (``mask + 1``: none)."""
+    for raw in (0xFB, 0xFB00, 0xFB000000):
+        if raw <= field.mask and j1939.not_available(raw, field.length) and \
+                not j1939.not_available(raw - 1, field.length):
+            return raw
+    return field.mask + 1
+
+
 class FrameCodec:
     """Decode our frames into samples and encode samples into frames.
 
@@ -109,6 +146,34 @@ class FrameCodec:
         return self._msg[pgn].decode(data, scaling=False, decode_choices=False)
 
     # ----------------------------------------------------------------- decode
+    def fast_layout(self, arbitration_id: int) -> FastLayout | None:
+        """The :class:`FastLayout` of the extended ``arbitration_id``, or None when its
+        frames are not one of our messages from a configured source, or not fit for the
+        inlined decoding (then :meth:`decode` is the only way)."""
+        pgn = j1939.pgn_of(arbitration_id)
+        msg = self._msg.get(pgn)
+        if msg is None or msg.length > 8 or not self._fast[pgn]:
+            return None
+        sa = arbitration_id & 0xFF
+
+        def spec(f: _Field) -> tuple[int, int, int, float, float]:
+            return (f.start, f.mask, _na_limit(f), f.scale, f.offset)
+
+        def counter(name: str) -> tuple[int, int]:
+            f = next(f for f in self._fields[pgn] if f.name == name)
+            return (f.start, f.mask)
+
+        if pgn == j1939.PGN_TREADLE and sa == self._treadle_sa:
+            return FastLayout("treadle", sa, None, (spec(self._force), spec(self._plunger)),
+                              counter("TreadleCounter"))
+        if pgn == j1939.PGN_CHAMBER and sa in self._chambers:
+            return FastLayout("chamber", sa, self._chambers[sa].id, (spec(self._chamber),),
+                              counter("ChamberCounter"))
+        if pgn == j1939.PGN_SUPPLY and not self._use_air1 and sa == self._supply_sa:
+            return FastLayout("supply", sa, None, (spec(self._supply),),
+                              counter("SupplyCounter"))
+        return None
+
     def decode(self, frame: RawFrame) -> Decoded:
         if frame.is_error or frame.is_remote or not frame.is_extended:
             return None
