@@ -130,8 +130,9 @@ def test_alerts_prints_the_active_and_the_raised_fault(hub, capsys):
 def test_alerts_json_prints_schema_valid_lines(hub, capsys):
     th, result = run_cli_in_thread(["alerts", "--url", hub.url.removesuffix("/stream"),
                                     "--json", "--samples", "--count", "2"])
-    wait_for(lambda: subscribed_clients(hub, ["application", "fault", "sample"]),
-             what="the CLI")
+    # the default kinds are these three too: wait for the answer to the subscribe instead
+    wait_for(lambda: [c["sent"] for c in hub.stats()["per_client"]] == [2],
+             what="the CLI's two hellos")
     hub.publish(chamber(5_000_000_000))
     hub.publish(edge())
     th.join(20)

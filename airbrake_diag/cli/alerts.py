@@ -150,7 +150,7 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
     try:
         with _connect(url, token, args.timeout) as ws:  # closes the connection on the way out
             ws.send(subscribe_message(kinds))
-            return _print_stream(ws, url, args.json, args.count, out, err)
+            return _print_stream(ws, url, kinds, args.json, args.count, out, err)
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # stdout closed (| head): nothing more to do
@@ -180,8 +180,8 @@ def _connect(url: str, token: str | None, timeout_s: float) -> Any:
         raise StreamError(f"cannot connect to {url}: {exc}") from None
 
 
-def _print_stream(ws: Any, url: str, as_json: bool, count: int | None, out: TextIO,
-                  err: TextIO) -> int:
+def _print_stream(ws: Any, url: str, kinds: list[str], as_json: bool, count: int | None,
+                  out: TextIO, err: TextIO) -> int:
     import json
 
     from websockets.exceptions import ConnectionClosedError, ConnectionClosedOK
@@ -207,6 +207,8 @@ def _print_stream(ws: Any, url: str, as_json: bool, count: int | None, out: Text
         if version != STREAM_VERSION:
             raise StreamError(f"{url}: the server speaks stream version {version}; this "
                               f"client speaks {STREAM_VERSION}")
+        if kind in KINDS and kind not in kinds:
+            continue  # sent before the server had our subscribe
         if as_json:
             print(text, file=out, flush=True)
         if kind == "hello":

@@ -490,8 +490,9 @@ class StreamHub:
                     self._forget(client)
                     await ws.close(exc.code, exc.reason)
                     break
-                # the answer to a subscribe: a fresh hello, ahead of anything queued
-                client.queue.appendleft(self._hello(client))
+                # the answer to a subscribe: a fresh hello, after what was queued before it
+                # (from this hello on, the client gets exactly its new kinds)
+                client.queue.append(self._hello(client))
                 client.ready.set()
         except ConnectionClosed as exc:
             if exc.sent is not None and exc.sent.code == CloseCode.MESSAGE_TOO_BIG:
