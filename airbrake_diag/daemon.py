@@ -10,7 +10,9 @@ Threads, each owning one thing::
                     supervisor: open, recv, on trouble close + back off + reopen
     frame queue --> [pipeline] step() each frame, tick() on a quiet bus
                                --(frames + records, batches)--> writer queue (bounded: blocks)
+               diagnostics (EKF, applications, faults) on the same records, in the same thread
     writer queue -> [writer]   owns the log (McapLog): writes everything, flush() every 1 s
+    DM1 queue ---> [dm1]       (only with [diagnostics] dm1_broadcast) sends DM1, BAM paced
                     [monitor]  receive-path health -> sd_notify READY / WATCHDOG / STATUS;
                                queue-overflow warnings
     main thread:   signals -> Daemon.request_stop(); waits; prints the summary (CLI)
@@ -56,6 +58,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
+from airbrake_diag.diagnostics.dm1_broadcast import (
+    BAM_PACKET_SPACING_S,
+    Dm1Broadcaster,
+    Dm1Message,
+)
+from airbrake_diag.diagnostics.engine import Diagnostics
+from airbrake_diag.diagnostics.faults import FaultEdge
 from airbrake_diag.errors import ConfigError
 from airbrake_diag.pipeline import Pipeline
 from airbrake_diag.records import ChamberEstimate, HealthEvent, RawFrame
@@ -85,6 +94,10 @@ OVERFLOW_WARNING_PERIOD_S = 1.0
 STATUS_PERIOD_S = 5.0
 #: At most this many frames are taken from the queue per batch.
 MAX_BATCH_FRAMES = 512
+#: Record batches (one per pipeline batch, up to MAX_BATCH_FRAMES frames) the diagnostics
+#: thread may lag behind before the pipeline skips diagnosing a batch (counted as
+#: diagnostics_dropped; everything is still logged).
+DIAG_QUEUE_BATCHES = 4096
 #: Batches the writer may lag behind before the pipeline waits for it.
 WRITER_QUEUE_BATCHES = 256
 #: Latencies kept for percentiles: the most recent this many frames.
@@ -101,6 +114,8 @@ DAEMON_EVENT_KINDS = {
     "reconnect": "the bus is open again after a bus error",
     "queue_overflow": "the frame queue was full and frames were dropped",
     "pipeline_error": "Pipeline.step raised on a frame (counted; the frame is still logged)",
+    "diagnostics_error": "the diagnostics stage raised on a record batch (counted)",
+    "dm1_send_failed": "sending a DM1 frame failed (counted)",
 }
 
 #: Events printed to stderr, with whether they raise or clear a condition.
@@ -109,7 +124,7 @@ NOTEWORTHY = {
     "bus_off": "raised", "error_frame": "event",
     "bus_error": "raised", "bus_open_failed": "raised", "reconnect": "cleared",
     "bus_open": "event", "queue_overflow": "raised", "time_jump_back": "event",
-    "pipeline_error": "raised",
+    "pipeline_error": "raised", "diagnostics_error": "raised", "dm1_send_failed": "raised",
 }
 
 #: Kernel receive buffer asked for on a SocketCAN socket [bytes] (capped by rmem_max).
@@ -125,6 +140,17 @@ class FrameLog(Protocol):
     def write_records(self, records: list) -> None: ...
     def flush(self) -> None: ...
     def close(self) -> None: ...
+
+
+class _DiagBatch(list):
+    """Diagnostics records in a writer batch (written on the /diag topics)."""
+
+
+@dataclass(frozen=True)
+class _ActiveItem:
+    """The DM1 content at a broadcast, for /diag/active."""
+
+    message: Dm1Message
 
 
 class BusDown(Exception):
@@ -285,6 +311,11 @@ class DaemonStats:
     bus_errors: int = 0
     reconnects: int = 0
     pipeline_errors: int = 0
+    diagnostics_errors: int = 0
+    diagnostics_dropped: int = 0
+    fault_edges: int = 0
+    dm1_frames_sent: int = 0
+    dm1_not_sent: int = 0
     watchdog_pings: int = 0
     latency: LatencyWindow = field(default_factory=LatencyWindow)
 
@@ -367,7 +398,12 @@ class Daemon:
         systemd's watchdog timeout [s] (default from ``$WATCHDOG_USEC``); pings are sent at
         half of it while the receive path is healthy.
     events : text stream, optional
-        Where noteworthy events are printed (default stderr; None: nowhere).
+        Where noteworthy events are printed (default stderr; None: nowhere). Fault edges
+        are printed there too as they happen.
+    diagnostics : Diagnostics or bool
+        The diagnostics stage (True: a default one for the vehicle; False: none).
+    dm1_broadcast : bool, optional
+        Send DM1 (default: the vehicle config's ``[diagnostics] dm1_broadcast``, off).
     """
 
     def __init__(self, vehicle: VehicleConfig, open_log: Callable[[], FrameLog], *,
@@ -376,13 +412,26 @@ class Daemon:
                  notifier: SystemdNotifier | None = None,
                  watchdog_s: float | None = None,
                  events: TextIO | None | str = "stderr",
-                 queue_frames: int | None = None) -> None:
+                 queue_frames: int | None = None,
+                 diagnostics: Diagnostics | bool = True,
+                 dm1_broadcast: bool | None = None) -> None:
         self.vehicle = vehicle
         self.bus_config = vehicle.bus
         if bus_factory is None and self.bus_config.interface not in SUPPORTED_INTERFACES:
             raise ConfigError(f"interface {self.bus_config.interface!r} is not supported by "
                               f"the daemon; use one of {', '.join(SUPPORTED_INTERFACES)}")
         self.pipeline = Pipeline(vehicle)
+        self.diagnostics = (Diagnostics(vehicle) if diagnostics is True
+                            else diagnostics or None)
+        send_dm1 = (vehicle.diagnostics.dm1_broadcast if dm1_broadcast is None
+                    else dm1_broadcast)
+        if send_dm1 and self.diagnostics is None:
+            raise ConfigError("DM1 broadcast needs the diagnostics stage")
+        self._dm1 = (Dm1Broadcaster(vehicle.diagnostics.dm1_source_address)
+                     if send_dm1 else None)
+        self._dm1_queue: queue.Queue = queue.Queue(maxsize=4)
+        self._diag_in: queue.Queue = queue.Queue(maxsize=DIAG_QUEUE_BATCHES)
+        self._bus: Any = None
         self.stats = DaemonStats()
         self.printer = EventPrinter(sys.stderr if events == "stderr" else events)
         self.notifier = notifier if notifier is not None else SystemdNotifier()
@@ -409,6 +458,8 @@ class Daemon:
         self._clock_ref: tuple[int, int] | None = None  # (frame t_ns, monotonic ns) of last
         self._threads: list[threading.Thread] = []
         self._started = False
+        self._last_diag_error = -math.inf
+        self._last_dm1_error = -math.inf
 
     # ------------------------------------------------------------ control
     def start(self) -> None:
@@ -418,10 +469,15 @@ class Daemon:
             raise RuntimeError("the daemon was already started")
         self._started = True
         warm_up(self.vehicle)
-        for name, target in (("airbrake-writer", self._writer_loop),
-                             ("airbrake-pipeline", self._pipeline_loop),
-                             ("airbrake-rx", self._receive_loop),
-                             ("airbrake-monitor", self._monitor_loop)):
+        threads = [("airbrake-writer", self._writer_loop),
+                   ("airbrake-pipeline", self._pipeline_loop),
+                   *([("airbrake-diag", self._diagnostics_loop)]
+                     if self.diagnostics is not None else []),
+                   ("airbrake-rx", self._receive_loop),
+                   ("airbrake-monitor", self._monitor_loop)]
+        if self._dm1 is not None:
+            threads.append(("airbrake-dm1", self._dm1_loop))
+        for name, target in threads:
             t = threading.Thread(target=target, name=name, daemon=True)
             self._threads.append(t)
             t.start()
@@ -552,6 +608,7 @@ class Daemon:
                 opened_ns = time.monotonic_ns()
                 received_before = self.stats.frames_received
                 self.bus_open = True
+                self._bus = bus
                 error: BaseException | None = None
                 try:
                     self._receive_from(bus)
@@ -559,6 +616,7 @@ class Daemon:
                     error = exc
                 finally:
                     self.bus_open = False
+                    self._bus = None
                     _close_bus(bus)
                 if error is None:  # stop requested
                     break
@@ -608,6 +666,7 @@ class Daemon:
     # ------------------------------------------------------------ pipeline thread
     def _pipeline_loop(self) -> None:
         frames = self._frames
+        diagnose = self.diagnostics is not None
         step = self.pipeline.step
         stats = self.stats
         latency = stats.latency
@@ -619,6 +678,7 @@ class Daemon:
             while True:
                 self._pipeline_beat_ns = monotonic_ns()
                 batch: list = []
+                diag_records: list | None = [] if diagnose else None
                 try:
                     items = [frames.get(timeout=TICK_PERIOD_S)]
                 except queue.Empty:
@@ -650,6 +710,8 @@ class Daemon:
                     if records:
                         batch.append(records)
                         self._print_noteworthy(records)
+                        if diag_records is not None:
+                            diag_records.extend(records)
                 if items:
                     stats.frames_processed += len(items)
                     rx_ns, frame = items[-1]
@@ -664,6 +726,10 @@ class Daemon:
                         if records:
                             batch.append(records)
                             self._print_noteworthy(records)
+                            if diag_records is not None:
+                                diag_records.extend(records)
+                if diag_records:
+                    self._diag_put(diag_records)
                 if batch:
                     self._to_writer(batch)
                 if finished:
@@ -671,7 +737,124 @@ class Daemon:
         except BaseException as exc:
             self._fail("pipeline thread", exc)
         finally:
+            if self.diagnostics is not None:
+                self._diag_in.put(_STOP)    # the diagnostics thread stops the writer
+            else:
+                self._to_writer(_STOP)
+
+    def _diag_put(self, records: list) -> None:
+        """Hand a batch's records to the diagnostics thread; never blocks the pipeline (a
+        full queue loses diagnosis, counted, never log data)."""
+        try:
+            self._diag_in.put_nowait(records)
+        except queue.Full:
+            self.stats.diagnostics_dropped += 1
+
+    # ------------------------------------------------------------ diagnostics thread
+    def _diagnostics_loop(self) -> None:
+        """EKF, applications, faults and DM1 scheduling on the pipeline's records, apart from
+        the pipeline so that a transient fit (tens of ms, once per application) never delays
+        the residuals."""
+        get = self._diag_in.get
+        try:
+            while True:
+                try:
+                    records = get(timeout=TICK_PERIOD_S)
+                except queue.Empty:
+                    records = None
+                if records is _STOP:
+                    break
+                batch: list = []
+                if records:
+                    self._diagnose(records, batch)
+                if self._dm1 is not None and self._clock_ref is not None:
+                    self._dm1_due(batch)
+                if batch:
+                    self._to_writer(batch)
+            if self._clock_ref is not None:
+                batch = []
+                self._diagnose_end(batch)
+                if batch:
+                    self._to_writer(batch)
+        except BaseException as exc:
+            self._fail("diagnostics thread", exc)
+        finally:
             self._to_writer(_STOP)
+
+    def _diagnose(self, records: list, batch: list) -> None:
+        """The diagnostics stage on one record list; its records join the batch."""
+        try:
+            extra = self.diagnostics.consume(records)
+        except Exception as exc:  # noqa: BLE001 - a diagnostics bug must not stop logging
+            self.stats.diagnostics_errors += 1
+            now = time.monotonic()
+            if now - self._last_diag_error >= PIPELINE_ERROR_REPORT_PERIOD_S:
+                self._last_diag_error = now
+                self._emit("diagnostics_error", "diagnostics",
+                           f"{_describe(exc)} ({self.stats.diagnostics_errors} so far)")
+            return
+        if extra:
+            batch.append(_DiagBatch(extra))
+            self._print_edges(extra)
+
+    def _diagnose_end(self, batch: list) -> None:
+        try:
+            extra = self.diagnostics.finish(self._clock_ref[0])
+        except Exception as exc:  # noqa: BLE001
+            self.stats.diagnostics_errors += 1
+            self._emit("diagnostics_error", "diagnostics", _describe(exc))
+            return
+        if extra:
+            batch.append(_DiagBatch(extra))
+            self._print_edges(extra)
+
+    def _print_edges(self, records: list) -> None:
+        for r in records:
+            if type(r) is FaultEdge:
+                self.stats.fault_edges += 1
+                self.printer.line(edge_line(r))
+
+    def _dm1_due(self, batch: list) -> None:
+        msg = self._dm1.due(self._clock_ref[0], self.diagnostics.faults.active())
+        if msg is None:
+            return
+        batch.append(_ActiveItem(msg))
+        try:
+            self._dm1_queue.put_nowait(msg)
+        except queue.Full:   # the sender is behind (bus trouble): the newest state wins
+            try:
+                self._dm1_queue.get_nowait()
+            except queue.Empty:
+                pass
+            self._dm1_queue.put_nowait(msg)
+
+    # ------------------------------------------------------------ DM1 thread
+    def _dm1_loop(self) -> None:
+        """Send each due DM1 (a BAM's TP.DT packets 50 ms apart) while the bus is open."""
+        import can
+
+        while not (self._stop_requested and self._rx_done):
+            try:
+                msg = self._dm1_queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            for k, (arbitration_id, data) in enumerate(msg.frames):
+                if k > 0:
+                    self._sleep(BAM_PACKET_SPACING_S)
+                bus = self._bus
+                if bus is None:
+                    self.stats.dm1_not_sent += 1
+                    continue
+                try:
+                    bus.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                         is_extended_id=True), timeout=0.1)
+                    self.stats.dm1_frames_sent += 1
+                except Exception as exc:  # noqa: BLE001 - never die on bus trouble
+                    self.stats.dm1_not_sent += 1
+                    now = time.monotonic()
+                    if now - self._last_dm1_error >= PIPELINE_ERROR_REPORT_PERIOD_S:
+                        self._last_dm1_error = now
+                        self._emit("dm1_send_failed", "dm1", _describe(exc))
 
     def _print_noteworthy(self, records: list) -> None:
         """Print the noteworthy events among ``records``; count the model estimates."""
@@ -700,6 +883,11 @@ class Daemon:
         log: FrameLog | None = None
         try:
             log = self._open_log()
+            diag_log = None
+            if self.diagnostics is not None and hasattr(log, "add_topic"):
+                from airbrake_diag.io.diag_log import DiagLogWriter
+
+                diag_log = DiagLogWriter(log, [c.id for c in self.vehicle.chambers])
             next_flush = time.monotonic() + FLUSH_PERIOD_S
             while True:
                 try:
@@ -710,9 +898,20 @@ class Daemon:
                     break
                 if batch:
                     for item in batch:
-                        if type(item) is RawFrame:
+                        kind = type(item)
+                        if kind is RawFrame:
                             log.write_frame(item)
                             stats.frames_written += 1
+                        elif kind is _DiagBatch:
+                            if diag_log is not None:
+                                diag_log.write(item)
+                            else:
+                                log.write_records(item)
+                            stats.records_written += len(item)
+                        elif kind is _ActiveItem:
+                            m = item.message
+                            if diag_log is not None:
+                                diag_log.write_active(m.t_ns, m.active, m.amber, m.red)
                         else:
                             log.write_records(item)
                             stats.records_written += len(item)
@@ -801,6 +1000,13 @@ def _close_bus(bus: Any) -> None:
         bus.shutdown()
     except Exception:  # noqa: BLE001 - closing a broken bus may fail too; it is gone anyway
         pass
+
+
+def edge_line(edge: FaultEdge) -> str:
+    """A fault edge as the daemon prints it."""
+    from airbrake_diag.io.diag_log import edge_text
+
+    return "fault " + edge_text(edge)
 
 
 def _describe(exc: BaseException) -> str:

@@ -22,8 +22,10 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
+from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.errors import ConfigError, LogFormatError
 from airbrake_diag.io import mcap_log
+from airbrake_diag.io.diag_log import DiagLogWriter
 from airbrake_diag.io.candump import CandumpLineError, CandumpReader, CandumpStats, parse_line
 from airbrake_diag.io.mcap_log import McapLog
 from airbrake_diag.pipeline import Pipeline
@@ -52,6 +54,8 @@ class ReplaySummary:
     realtime_factor : duration_s / wall_s (inf if the wall time is 0).
     sent : frames sent to a bus.
     snapshot : the pipeline's health at the last frame (counters, residual RMS per chamber).
+    diagnostics : the diagnostics summary (faults, applications, per-chamber estimates), None
+        when the replay ran without the diagnostics stage.
     """
 
     frames: int
@@ -63,6 +67,7 @@ class ReplaySummary:
     realtime_factor: float
     sent: int = 0
     snapshot: HealthSnapshot | None = None
+    diagnostics: dict | None = None
 
 
 class _Pacer:
@@ -102,8 +107,11 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
                   clock: Callable[[], float] = time.monotonic,
                   sleep: Callable[[float], None] = time.sleep,
                   progress: Progress | None = None, total: int | None = None,
-                  progress_every: int = PROGRESS_EVERY_FRAMES) -> ReplaySummary:
-    """Run ``frames`` through ``pipeline``; write frames and records to ``log``.
+                  progress_every: int = PROGRESS_EVERY_FRAMES,
+                  diagnostics: Diagnostics | None = None,
+                  on_diagnostics: Callable[[list, int], None] | None = None) -> ReplaySummary:
+    """Run ``frames`` through ``pipeline`` (and its records through ``diagnostics``); write
+    frames and records to ``log``.
 
     Parameters
     ----------
@@ -119,6 +127,12 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
         Pace by the frame clock with ``clock`` [s] and ``sleep`` [s].
     progress : callable(done, total), optional
         Called every ``progress_every`` frames and at the end; ``total`` is passed through.
+    diagnostics : Diagnostics, optional
+        A fresh diagnostics stage of the vehicle: EKF, applications and fault edges, logged
+        on the ``/diag/...`` topics; its open applications are closed at the end.
+    on_diagnostics : callable(records, t0_ns), optional
+        Called with every non-empty list of diagnostics records (e.g. to print fault edges)
+        and the frame time of the first record [ns].
 
     Returns
     -------
@@ -127,6 +141,9 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
     step = pipeline.step
     write_frame = log.write_frame if log is not None else None
     write_records = log.write_records if log is not None else None
+    consume = diagnostics.consume if diagnostics is not None else None
+    write_diag = (DiagLogWriter(log, [c.id for c in pipeline.vehicle.chambers]).write
+                  if log is not None and diagnostics is not None else None)
     pacer = _Pacer(clock, sleep) if realtime else None
     send = bus.send if bus is not None else None
     per_type: dict[str, int] = {}
@@ -146,9 +163,11 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
             if write_records is not None:
                 write_records(records)
             else:
-                for r in records:
-                    name = type(r).__name__
-                    per_type[name] = per_type.get(name, 0) + 1
+                _count(per_type, records)
+            if consume is not None:
+                extra = consume(records)
+                if extra:
+                    _diag_out(extra, write_diag, per_type, on_diagnostics, diagnostics)
         n += 1
         if first is None:
             first = frame.t_ns
@@ -156,6 +175,10 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
         if n == next_progress:
             progress(n, total)
             next_progress += progress_every
+    if diagnostics is not None and last is not None:
+        extra = diagnostics.finish(last)
+        if extra:
+            _diag_out(extra, write_diag, per_type, on_diagnostics, diagnostics)
     wall = clock() - wall0
     if progress is not None:
         progress(n, total)
@@ -165,7 +188,24 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
         last_t_ns=last, duration_s=duration, wall_s=wall,
         realtime_factor=duration / wall if wall > 0 else math.inf,
         sent=n if bus is not None else 0,
-        snapshot=pipeline.snapshot(last) if last is not None else None)
+        snapshot=pipeline.snapshot(last) if last is not None else None,
+        diagnostics=diagnostics.summary() if diagnostics is not None else None)
+
+
+def _count(per_type: dict[str, int], records: list) -> None:
+    for r in records:
+        name = type(r).__name__
+        per_type[name] = per_type.get(name, 0) + 1
+
+
+def _diag_out(extra: list, write_diag, per_type: dict[str, int], on_diagnostics,
+              diagnostics: Diagnostics) -> None:
+    if write_diag is not None:
+        write_diag(extra)
+    else:
+        _count(per_type, extra)
+    if on_diagnostics is not None:
+        on_diagnostics(extra, diagnostics.t0_ns or 0)
 
 
 def play_to_bus(frames: Iterable[RawFrame], bus, realtime: bool = True, *,
@@ -297,10 +337,14 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
                 progress: Progress | None = None, software_version: str | None = None,
                 clock: Callable[[], float] = time.monotonic,
                 sleep: Callable[[float], None] = time.sleep,
-                compression: str = "zstd") -> tuple[ReplaySummary, FrameSource, VehicleConfig]:
+                compression: str = "zstd", diagnostics: bool = False,
+                on_diagnostics: Callable[[list, int], None] | None = None,
+                ) -> tuple[ReplaySummary, FrameSource, VehicleConfig]:
     """Replay the log ``in_path`` into a new MCAP ``out_path`` (and/or onto ``bus``).
 
     Without ``vehicle``, an MCAP's embedded vehicle config is used, else the bench default.
+    ``diagnostics``: run the diagnostics stage (EKF, applications, faults) too (the CLI's
+    default; off here so that callers measuring the issue-3 pipeline get it alone).
     """
     if out_path is not None and Path(out_path).exists() and \
             Path(out_path).resolve() == Path(in_path).resolve():
@@ -321,7 +365,9 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
     try:
         summary = replay_frames(source.frames, Pipeline(vehicle), log, bus=bus,
                                 realtime=realtime, clock=clock, sleep=sleep,
-                                progress=progress, total=source.total)
+                                progress=progress, total=source.total,
+                                diagnostics=Diagnostics(vehicle) if diagnostics else None,
+                                on_diagnostics=on_diagnostics)
     finally:
         if log is not None:
             log.close()

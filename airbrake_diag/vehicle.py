@@ -63,6 +63,19 @@ class InputConfig:
 
 
 @dataclass(frozen=True)
+class DiagnosticsOutputConfig:
+    """What the daemon does with its diagnoses on the vehicle bus (``[diagnostics]``).
+
+    ``dm1_broadcast``: send active faults as J1939 DM1 at 1 Hz and on change (off by default:
+    it transmits on the vehicle bus); ``dm1_source_address``: our J1939 address (default 0x0B,
+    "brakes - system controller" in J1939-81's preferred addresses).
+    """
+
+    dm1_broadcast: bool = False
+    dm1_source_address: int = 0x0B
+
+
+@dataclass(frozen=True)
 class TimingConfig:
     nominal_rate_hz: float
     air1_rate_hz: float
@@ -94,6 +107,7 @@ class VehicleConfig:
     inputs: InputConfig = None  # type: ignore[assignment]
     timing: TimingConfig = None  # type: ignore[assignment]
     chambers: tuple[ChamberConfig, ...] = ()
+    diagnostics: DiagnosticsOutputConfig = DiagnosticsOutputConfig()
 
     def chamber_by_sa(self) -> dict[int, ChamberConfig]:
         return {c.source_address: c for c in self.chambers}
@@ -206,7 +220,20 @@ def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
         raise ConfigError(f"{src}: no [[chambers]] configured")
     if len({c.id for c in chambers}) != len(chambers):
         raise ConfigError(f"{src}: chamber ids must be unique")
+    dg = data.get("diagnostics", {})
+    unknown = set(dg) - {"dm1_broadcast", "dm1_source_address"}
+    if unknown:
+        raise ConfigError(f"{src}: [diagnostics] has unknown keys {sorted(unknown)}")
+    diag = DiagnosticsOutputConfig(
+        dm1_broadcast=bool(dg.get("dm1_broadcast", False)),
+        dm1_source_address=int(dg.get("dm1_source_address", 0x0B)))
+    if not 0 <= diag.dm1_source_address <= 253:
+        raise ConfigError(f"{src}: [diagnostics] dm1_source_address must be 0..253")
+    if diag.dm1_source_address in seen_sa | {inputs.treadle_source_address,
+                                             inputs.supply_source_address}:
+        raise ConfigError(f"{src}: [diagnostics] dm1_source_address "
+                          f"0x{diag.dm1_source_address:02X} is a sensor's address")
     return VehicleConfig(
         name=str(veh.get("name", p.stem)), path=src, text=text, model=model,
         model_text=model_text, dbc_path=str(dbc_path), dbc=dbc, bus=bus, inputs=inputs,
-        timing=timing, chambers=tuple(chambers))
+        timing=timing, chambers=tuple(chambers), diagnostics=diag)

@@ -255,10 +255,15 @@ def test_demo_runs_the_daemon_on_recorded_logs(tmp_path, capsys):
     code, stdout, err = _run(["demo", "--out-dir", out_dir, "--fast"], capsys)
     assert code == 0, err
     assert "frames dropped: 0" in stdout
-    assert frame_count(out_dir / "daemon.mcap") == 2 * 9003
+    assert frame_count(out_dir / "daemon.mcap") == 9003 + 33303
     lines = {ln.split(":")[0].strip(): ln for ln in stdout.splitlines() if ".mcap:" in ln}
     assert "explained by the healthy model" in lines["fault_free_90.mcap"]
     assert "NOT explained" in lines["pushrod_50mm.mcap"]
+    # the daemon found the fault as it happened, and only while the faulty log played
+    raised = [ln for ln in stdout.splitlines() if "RAISED" in ln]
+    assert len(raised) == 1 and "PUSHROD_OUT_OF_ADJUSTMENT front_left" in raised[0]
+    assert "faults found in pushrod_50mm.mcap: PUSHROD_OUT_OF_ADJUSTMENT" in stdout
+    assert "faults found in fault_free_90.mcap: none" in stdout
     assert (out_dir / "apply_exhaust_90.png").stat().st_size > 20_000
 
 

@@ -183,8 +183,11 @@ def test_simulate_writes_frame_logs_that_replay_reads(tmp_path, capsys):
         outs.append(tmp_path / f"replay-{src.suffix[1:]}.mcap")
         code, stdout, err = _run(["replay", src, "--out", outs[-1], "--no-progress"], capsys)
         assert code == 0, err
-        line = stdout.strip().splitlines()[-1]
+        line = next(ln for ln in stdout.splitlines() if ln.startswith("replay: "))
         assert line.startswith(f"replay: {len(list(read_frames(sim_mcap)))} frames, 3.000 s")
+        # the diagnostics stage's account of the healthy log
+        assert "faults: none" in stdout
+        assert "apply 0.3" in stdout and "(pass)" in stdout
         assert "real time" in line and "residual RMS front_left" in line
         rms = float(line.split("residual RMS front_left ")[1].split(" kPa")[0])
         assert 0.1 < rms < 1.0  # 0.5 kPa sensor noise

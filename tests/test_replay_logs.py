@@ -1,5 +1,6 @@
-"""Every committed log in replay_logs/ replays deterministically into a valid MCAP, and shows
-what its README row says it holds."""
+"""Every committed log in replay_logs/ replays deterministically into a valid MCAP (the
+diagnostics stage included), and shows what its README row says it holds: the residual of the
+fault-free model and the faults the diagnostics find (and no others)."""
 
 from __future__ import annotations
 
@@ -23,11 +24,25 @@ EXPECTED_RMS = {
     "restricted_flow_0.5.mcap": (20.0, None),
 }
 
+#: the faults the diagnostics must raise on each log, and no others
+EXPECTED_FAULTS = {
+    "fault_free_60.mcap": set(),
+    "fault_free_80.mcap": set(),
+    "fault_free_90.mcap": set(),
+    "fault_free_90.log": set(),
+    "perturbed_5pct.mcap": set(),
+    "pushrod_50mm.mcap": {"PUSHROD_OUT_OF_ADJUSTMENT"},
+    "restricted_flow_0.5.mcap": {"RESTRICTED_FLOW", "SLOW_APPLY"},
+    "leak_6psi_min.mcap": {"LEAK"},
+    "low_supply_55.mcap": {"LOW_SUPPLY_PRESSURE", "LOW_SUPPLY_PRESSURE_CRITICAL"},
+    "sensor_stuck_dropouts.mcap": {"SENSOR_STUCK"},
+}
+
 
 def test_the_committed_logs_are_there():
     names = {p.name for p in LOGS}
     assert {"fault_free_60.mcap", "fault_free_80.mcap", "fault_free_90.mcap",
-            "pushrod_50mm.mcap", "restricted_flow_0.5.mcap", "leak_20psi_min.mcap",
+            "pushrod_50mm.mcap", "restricted_flow_0.5.mcap", "leak_6psi_min.mcap",
             "low_supply_55.mcap", "perturbed_5pct.mcap", "sensor_stuck_dropouts.mcap",
             "fault_free_90.log"} <= names
     assert sum(p.stat().st_size for p in LOGS) < 8 * 2**20  # a few MB in all
@@ -39,8 +54,8 @@ def replays(tmp_path_factory):
     base = tmp_path_factory.mktemp("replays")
     for log in LOGS:
         a, b = base / f"{log.name}.a.mcap", base / f"{log.name}.b.mcap"
-        summary, _, _ = replay_file(log, a)
-        replay_file(log, b)
+        summary, _, _ = replay_file(log, a, diagnostics=True)
+        replay_file(log, b, diagnostics=True)
         out[log.name] = (summary, a, b)
     return out
 
@@ -64,3 +79,25 @@ def test_residual_matches_what_the_log_holds(replays, name):
     assert rms >= lo
     if hi is not None:
         assert rms < hi
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED_FAULTS))
+def test_diagnostics_find_what_the_log_holds(replays, name):
+    summary, out, _ = replays[name]
+    found = {f["code"] for f in summary.diagnostics["faults"]}
+    assert found == EXPECTED_FAULTS[name]
+    # the edges are in the replayed MCAP too, one raised edge per fault found
+    edges = [t for t, _, _ in derived_messages(out) if t == "/diag/faults"]
+    assert len(edges) >= len(found)
+
+
+def test_stroke_and_leak_estimates_of_the_fault_logs(replays):
+    est = replays["pushrod_50mm.mcap"][0].diagnostics["chambers"]["front_left"]
+    assert abs(est["stroke_mm"] - 50.8) < 2.0 and est["stroke_sigma_mm"] < 1.5
+    healthy = replays["fault_free_90.mcap"][0].diagnostics["chambers"]["front_left"]
+    assert abs(healthy["stroke_mm"] - 25.4) < 2.0
+    assert not healthy["leak_observable"]       # regulated supply: no reservoir signal
+    leak = replays["leak_6psi_min.mcap"][0].diagnostics["chambers"]["front_left"]
+    assert leak["leak_observable"] and abs(leak["leak_psi_min_at_90psi"] - 6.0) < 1.0
+    flow = replays["restricted_flow_0.5.mcap"][0].diagnostics["chambers"]["front_left"]
+    assert abs(flow["flow_scale"] - 0.5) < 0.05

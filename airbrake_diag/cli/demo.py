@@ -2,9 +2,11 @@
 
 The live daemon (the same threads as ``airbrake-diag run``) listens on python-can's in-process
 virtual bus with the embedded bench vehicle; the demo plays two committed logs onto that bus
-in real time, a healthy brake and then one with its push rod out of adjustment, stops the
-daemon as SIGTERM would, and prints what the daemon saw: frames, drops, latency, and how well
-the fault-free model explains each log. It also renders the simulator's thesis-figure plot.
+in real time, a healthy brake and then three applications with the push rod out of
+adjustment, stops the daemon as SIGTERM would, and prints what the daemon saw: the fault
+edges as they happen, frames, drops, latency, how well the fault-free model explains each log,
+the faults found in each, and every application with its FMVSS 121 timing and stroke estimate.
+It also renders the simulator's thesis-figure plot.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ REPO_LOGS = Path(__file__).resolve().parents[2] / "replay_logs"
 #: (log, what it holds), played in this order.
 DEMO_LOGS = (
     ("fault_free_90.mcap", "healthy brake, apply and release at 90 psig"),
-    ("pushrod_50mm.mcap", "push rod out of adjustment: 50.8 mm stroke at shoe contact"),
+    ("pushrod_50mm.mcap", "push rod out of adjustment: 50.8 mm stroke at shoe contact, three "
+                          "snap applications"),
 )
 GAP_S = 0.5
 
@@ -143,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
                    else "NOT explained by the healthy model: a fault")
         print(f"  {name}: {len(res)} estimates, residual RMS {_rms(res):.2f} kPa, "
               f"worst {worst:+.1f} kPa -> {verdict}")
+    _print_diagnostics(daemon, windows)
     if not args.no_plots:
         from airbrake_diag.model import BrakeModel, load_params
         from airbrake_diag.plot import plot_run
@@ -163,3 +167,33 @@ def run(args: argparse.Namespace) -> int:
         print(f"airbrake-diag demo: error: {daemon.failure}", file=sys.stderr)
         return 1
     return 0
+
+
+def _print_diagnostics(daemon, windows: list[tuple[str, float, float]]) -> None:
+    """The faults found in each played log and every application (from the daemon's
+    diagnostics stage)."""
+    diag = daemon.diagnostics
+    if diag is None:
+        return
+    summary = diag.summary()
+    t0 = (diag.t0_ns or 0) * 1e-9
+
+    def window_of(t_abs_s: float) -> str:
+        for name, start, end in windows:
+            if start <= t_abs_s <= end + GAP_S:
+                return name
+        return "?"
+
+    found: dict[str, list[str]] = {name: [] for name, _, _ in windows}
+    for f in summary["faults"]:
+        found.setdefault(window_of(t0 + f["raised_at_s"]), []).append(f["code"])
+    print("\nthe diagnostics (EKF, per-application stroke fit, FMVSS 121 timing, faults):")
+    for name, codes in found.items():
+        print(f"  faults found in {name}: {', '.join(sorted(set(codes))) or 'none'}")
+    for a in summary["applications"]:
+        apply_t = "-" if a["apply_time_s"] is None else f"{a['apply_time_s']:.3f} s"
+        fit = ("" if a["fit_stroke_mm"] is None else
+               f", stroke {a['stroke_mm']:.1f} +- {a['stroke_sigma_mm']:.1f} mm "
+               f"(limit {a['stroke_limit_mm']:.1f})")
+        print(f"  application in {window_of(t0 + a['start_s'])}: peak {a['peak_psig']:.1f} "
+              f"psig, apply {apply_t} ({a['apply_verdict']}){fit}")

@@ -35,6 +35,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                              "configs/vehicle_bench.toml)")
     parser.add_argument("--realtime", action="store_true",
                         help="pace the frames by their timestamps")
+    parser.add_argument("--summary", metavar="OUT.json",
+                        help="write faults, applications and per-chamber estimates as JSON")
+    parser.add_argument("--no-diagnostics", action="store_true",
+                        help="run decoding and the lockstep model only (no EKF, applications "
+                             "or faults)")
+    parser.add_argument("--quiet-faults", action="store_true",
+                        help="do not print fault edges as they happen")
     progress = parser.add_mutually_exclusive_group()
     progress.add_argument("--progress", action="store_true", dest="force_progress",
                           help="show a progress bar on stderr even when it is not a terminal")
@@ -113,10 +120,15 @@ def run(args: argparse.Namespace) -> int:
     bus = None
     if args.to_bus:
         bus = _open_bus(args, vehicle)
+    if args.summary is not None and args.no_diagnostics:
+        raise AirbrakeDiagError("--summary needs the diagnostics stage (drop --no-diagnostics)")
+    printer = None if args.quiet_faults else EdgePrinter(sys.stdout, bar)
     try:
         summary, source, used = replay_file(args.input, args.out, vehicle,
                                             realtime=args.realtime, bus=bus, progress=bar,
-                                            software_version=__version__)
+                                            software_version=__version__,
+                                            diagnostics=not args.no_diagnostics,
+                                            on_diagnostics=printer)
     except _can_errors() as exc:
         raise AirbrakeDiagError(f"sending to {args.interface}:{bus.channel_info}: "
                                 f"{exc}") from exc
@@ -132,7 +144,82 @@ def run(args: argparse.Namespace) -> int:
         where = "stored in the log" if used.path.endswith("#vehicle_config") else "default"
         print(f"vehicle ({where}): {used.name}")
     print(summary_line(summary, args.out))
+    if summary.diagnostics is not None:
+        for line in diagnostics_lines(summary.diagnostics):
+            print(line)
+        if args.summary is not None:
+            write_summary_json(args.summary, summary, args.input)
+            print(f"summary: {args.summary}")
     return 0
+
+
+class EdgePrinter:
+    """Prints fault edges as the replay finds them (``T s  RAISED CODE chamber ...``)."""
+
+    def __init__(self, stream, bar: ProgressBar | None) -> None:
+        self.stream = stream
+        self.bar = bar
+
+    def __call__(self, records: list, t0_ns: int) -> None:
+        from airbrake_diag.diagnostics.faults import FaultEdge
+        from airbrake_diag.io.diag_log import edge_text
+
+        for r in records:
+            if type(r) is FaultEdge:
+                if self.bar is not None and self.bar.drawn:
+                    self.stream.write("\n")
+                    self.bar.drawn = False
+                self.stream.write(f"{(r.t_ns - t0_ns) * 1e-9:9.3f} s  {edge_text(r)}\n")
+                self.stream.flush()
+
+
+def diagnostics_lines(diag: dict) -> list[str]:
+    """Readable lines: applications with FMVSS verdicts, final estimates, faults."""
+    lines = []
+    apps = diag["applications"]
+    if apps:
+        lines.append(f"applications: {len(apps)}")
+        for a in apps:
+            apply_t = "-" if a["apply_time_s"] is None else f"{a['apply_time_s']:.3f} s"
+            rel_t = "-" if a["release_time_s"] is None else f"{a['release_time_s']:.3f} s"
+            fit = "" if a["fit_stroke_mm"] is None else f", fit stroke {a['fit_stroke_mm']:.1f} mm"
+            lines.append(f"  {a['chamber']} at {a['start_s']:.2f} s: peak {a['peak_psig']:.1f} "
+                         f"psig, apply {apply_t} ({a['apply_verdict']}), release {rel_t} "
+                         f"({a['release_verdict']}){fit}")
+    for cid, e in diag["chambers"].items():
+        leak = (f"leak {e['leak_psi_min_at_90psi']:.1f} +- {e['leak_sigma_psi_min']:.1f} "
+                f"psi/min" if e["leak_observable"] else "leak not observable (no reservoir "
+                                                         "signal)")
+        lines.append(f"estimates {cid}: stroke {e['stroke_mm']:.1f} +- "
+                     f"{e['stroke_sigma_mm']:.1f} mm (limit {e['stroke_limit_mm']:.1f}), "
+                     f"flow scale {e['flow_scale']:.2f} +- {e['flow_sigma']:.2f}, {leak}")
+    faults = diag["faults"]
+    if not faults:
+        lines.append("faults: none")
+    for f in faults:
+        cleared = ("still active" if f["cleared_at_s"] is None
+                   else f"cleared at {f['cleared_at_s']:.2f} s")
+        lines.append(f"fault {f['code']} {f['chamber'] or ''} ({f['severity']}): raised at "
+                     f"{f['raised_at_s']:.2f} s, {cleared}")
+    return lines
+
+
+def write_summary_json(path: str, summary, source: str) -> None:
+    """The ``--summary`` file: faults, applications, per-chamber estimates and the run."""
+    import json
+
+    doc = {"source": str(source), "frames": summary.frames,
+           "duration_s": summary.duration_s, **summary.diagnostics}
+    try:
+        with open(path, "w") as f:
+            json.dump(doc, f, indent=2, allow_nan=False, default=_nan_free)
+            f.write("\n")
+    except OSError as exc:
+        raise AirbrakeDiagError(f"cannot write {path}: {exc.strerror}") from exc
+
+
+def _nan_free(value):
+    raise TypeError(f"not JSON: {value!r}")
 
 
 def _can_errors() -> tuple[type[BaseException], ...]:

@@ -81,6 +81,8 @@ class DecisionConfig:
     nis_cusum_drift: float = 4.0
     nis_cusum_threshold: float = 100.0
     time_eval_period_s: float = 0.01
+    parameter_jump_nis: float = 25.0         # a per-application measurement this far off
+                                             # (NIS) resets the parameter to its prior
 
 
 @dataclass(frozen=True)
@@ -272,6 +274,7 @@ class _ChamberDiag:
         self.n_applications = 0
         self.n_fits = 0
         self.n_leak_obs = 0
+        self.n_resets = 0
         self.reservoir_seen = False
 
 
@@ -291,7 +294,7 @@ class Diagnostics:
         self._plunger_mm = 0.0
         self._supply_kpa: float | None = None
         self._last_inputs: tuple | None = None
-        self._t0_ns: int | None = None
+        self.t0_ns: int | None = None
         self._t_eval_ns: int | None = None
         self._eval_period_ns = int(self.cfg.decisions.time_eval_period_s * 1e9)
         self.edges: list[FaultEdge] = []
@@ -350,6 +353,7 @@ class Diagnostics:
                 "flow_scale": p["flow_scale"], "flow_sigma": p["flow_sigma"],
                 "applications": cd.n_applications, "stroke_fits": cd.n_fits,
                 "leak_observations": cd.n_leak_obs,
+                "parameter_resets": cd.n_resets,
                 "leak_observable": cd.reservoir_seen,
             }
         return out
@@ -357,7 +361,7 @@ class Diagnostics:
     def summary(self) -> dict:
         """``faults``, ``applications`` and per-chamber ``chambers`` estimates (JSON-ready);
         times ``*_s`` from the first record seen."""
-        t0 = self._t0_ns or 0
+        t0 = self.t0_ns or 0
         faults: list[dict] = []
         open_by_key: dict = {}
         for e in self.edges:
@@ -377,8 +381,8 @@ class Diagnostics:
 
     # ----------------------------------------------------------------- inputs
     def _first(self, t_ns: int) -> None:
-        if self._t0_ns is None:
-            self._t0_ns = t_ns
+        if self.t0_ns is None:
+            self.t0_ns = t_ns
 
     def _queue_inputs(self, t_ns: int) -> None:
         supply_pa = self._p_atm + max(self._supply_kpa or 0.0, 0.0) * 1e3
@@ -578,16 +582,20 @@ class Diagnostics:
             if fit is not None:
                 ev = self.cfg.evidence
                 r = fit.cov + np.diag([ev.stroke_model_sigma_mm ** 2, ev.flow_model_sigma ** 2])
-                cd.est.observe((ek.X_STROKE, ek.X_FLOW),
-                               np.array([fit.stroke_mm, fit.flow_scale]), r)
+                _, reset = cd.est.observe((ek.X_STROKE, ek.X_FLOW),
+                                          np.array([fit.stroke_mm, fit.flow_scale]), r,
+                                          reset_nis=self.cfg.decisions.parameter_jump_nis)
                 cd.n_fits += 1
+                cd.n_resets += reset
             leak = self._leak(cd)
             if leak is not None:
                 ev = self.cfg.evidence
-                cd.est.observe((ek.X_LEAK,), np.array([leak.rate_psi_min]),
-                               np.array([[leak.sigma_psi_min ** 2
-                                          + ev.leak_model_sigma_psi_min ** 2]]))
+                _, reset = cd.est.observe(
+                    (ek.X_LEAK,), np.array([leak.rate_psi_min]),
+                    np.array([[leak.sigma_psi_min ** 2 + ev.leak_model_sigma_psi_min ** 2]]),
+                    reset_nis=self.cfg.decisions.parameter_jump_nis)
                 cd.n_leak_obs += 1
+                cd.n_resets += reset
         p = cd.est.parameters() if cd.est is not None else None
         report = ApplicationReport(
             application=app,
@@ -655,7 +663,11 @@ class Diagnostics:
     # ------------------------------------------------------------------- time
     def _nis(self, cd: _ChamberDiag, est: Estimate, out: list) -> None:
         d = self.cfg.decisions
-        cd.cusum = max(0.0, cd.cusum + est.nis - d.nis_cusum_drift)
+        # one-sided CUSUM of NIS above its drift, capped at twice the threshold so that it
+        # falls back below the threshold within threshold/drift updates once the innovations
+        # are consistent again (a mismatch the parameters then explain is not remembered)
+        cd.cusum = min(max(0.0, cd.cusum + est.nis - d.nis_cusum_drift),
+                       2.0 * d.nis_cusum_threshold)
         condition = (cd.cusum > d.nis_cusum_threshold
                      and not self.faults.any_active(cd.id, EXPLAINING))
         edge = self.faults.observe_time(est.t_ns, "MODEL_MISMATCH", cd.id, condition,

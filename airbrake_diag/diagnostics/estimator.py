@@ -131,8 +131,10 @@ class ChamberEstimator:
         self._n_jac = int(min(max(config.pressure_jac_states, 1), ek.N_X))
         f = _ModelEKF(self)
         f.x = x0.reshape(ek.N_X, 1)
-        f.P = np.diag([1e-6, config.leak_prior_sigma_psi_min ** 2,
-                       config.stroke_prior_sigma_mm ** 2, config.flow_prior_sigma ** 2])
+        self._prior_var = np.array([1e-6, config.leak_prior_sigma_psi_min ** 2,
+                                    config.stroke_prior_sigma_mm ** 2,
+                                    config.flow_prior_sigma ** 2])
+        f.P = np.diag(self._prior_var)
         f.R = np.array([[config.measurement_sigma_kpa ** 2]])
         self.ekf = f
         self._h_row = np.zeros(ek.N_X)
@@ -209,20 +211,36 @@ class ChamberEstimator:
             flow_scale=float(x[ek.X_FLOW]), flow_sigma=float(sig[ek.X_FLOW]),
             innovation_kpa=y, innovation_var_kpa2=s, nis=nis)
 
-    def observe(self, components: tuple[int, ...], z: np.ndarray, r: np.ndarray) -> float:
+    def observe(self, components: tuple[int, ...], z: np.ndarray, r: np.ndarray,
+                reset_nis: float | None = None) -> tuple[float, bool]:
         """A direct measurement ``z`` of state ``components`` (indices of
         :mod:`ekf_kernel`, e.g. ``(X_STROKE, X_FLOW)``) with covariance ``r``, such as one
-        application's transient fit; returns its NIS. Units those of the state."""
+        application's transient fit. Units those of the state.
+
+        Returns (NIS of the measurement against the prediction, whether the components were
+        reset). With ``reset_nis``: a measurement further than that from the estimate (NIS)
+        is taken as a change of the parameter rather than noise (a random walk's small steps
+        cannot follow a jump, such as an adjuster that let go or a brake serviced): those
+        components' covariance is set back to the prior before the update.
+        """
         f = self.ekf
         idx = list(components)
         h = np.zeros((len(idx), ek.N_X))
         for row, k in enumerate(idx):
             h[row, k] = 1.0
         zc = np.asarray(z, dtype=np.float64).reshape(len(idx), 1)
-        f.update(zc, lambda _x: h, lambda x: h @ x, R=np.asarray(r, dtype=np.float64))
+        rm = np.asarray(r, dtype=np.float64)
+        y0 = (zc - h @ f.x).reshape(len(idx))
+        nis = float(y0 @ np.linalg.solve(h @ f.P @ h.T + rm, y0))
+        reset = reset_nis is not None and nis > reset_nis
+        if reset:
+            for k in idx:
+                f.P[k, :] = 0.0
+                f.P[:, k] = 0.0
+                f.P[k, k] = self._prior_var[k]
+        f.update(zc, lambda _x: h, lambda x: h @ x, R=rm)
         self._project()
-        y = f.y.reshape(len(idx))
-        return float(y @ f.SI @ y)
+        return nis, reset
 
     def _project(self) -> None:
         """Keep the random walks in their physical ranges (projection onto the box)."""

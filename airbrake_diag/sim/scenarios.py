@@ -163,6 +163,30 @@ def snap(params: ModelParams, supply_psig: float, rate_hz: float = 1000.0,
                          name or f"snap_{supply_psig:g}")
 
 
+def snap_cycles(params: ModelParams, supply_psig: float, rate_hz: float = 1000.0,
+                cycles: int = 3, hold_s: float = 2.0, rest_s: float = 2.0,
+                name: str = "") -> InputSeries:
+    """Repeated snap full applications (an inspection sequence): each applied in one sample,
+    held ``hold_s`` (long enough to read the reservoir's applied leakage), released in one
+    sample, then ``rest_s`` released so that the chamber is back at atmosphere."""
+    if cycles < 1 or hold_s <= 0 or rest_s <= 0:
+        raise ScenarioError("snap_cycles needs cycles >= 1 and positive hold and rest times")
+    ps = _psig(params, supply_psig)
+    f = full_force_n(params, ps)
+    eps = 0.5 / rate_hz
+    t_k, f_k = [0.0], [0.0]
+    t = 0.1
+    for _ in range(cycles):
+        t_k += [t - eps, t, t + hold_s - eps, t + hold_s]
+        f_k += [0.0, f, f, 0.0]
+        t += hold_s + rest_s
+    duration = t - rest_s + 1.0
+    t_k.append(duration)
+    f_k.append(0.0)
+    return _pedal_series(params, ps, t_k, f_k, duration, rate_hz,
+                         name or f"snap_cycles_{supply_psig:g}")
+
+
 @dataclass(frozen=True)
 class ScenarioSpec:
     name: str
@@ -192,6 +216,11 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         _spec("partial_90", "partial applications 20/40/60 psig at 90 psig supply",
               partial, 90),
         _spec("snap_100", "snap full application from 100 psig (FMVSS 121 timing)", snap, 100),
+        _spec("snap_cycles_100", "three snap full applications from 100 psig, held 2 s, 2 s "
+              "apart (an inspection sequence: stroke, timing and applied leakage)",
+              snap_cycles, 100),
+        _spec("snap_cycles_80", "three snap full applications from 80 psig, held 2 s",
+              snap_cycles, 80),
     ]
 }
 
