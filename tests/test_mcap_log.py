@@ -452,3 +452,102 @@ def test_a_corrupt_chunk_is_an_error_not_a_silent_gap(tmp_path, vehicle, sim):
     path.write_bytes(bytes(data))
     with pytest.raises(LogFormatError, match="corrupt"):
         list(read_frames(path))
+
+
+# ------------------------------------------------------------------ the compiled frame reader
+def _python_frames(path, monkeypatch, **kwargs):
+    """read_frames with the compiled chunk reader switched off (the Python parser only)."""
+    import airbrake_diag.io.mcap_log as mcap_log_module
+
+    with monkeypatch.context() as m:
+        m.setattr(mcap_log_module, "_frames_of_chunk", lambda raw, cid: None)
+        return _frames_or_error(path, **kwargs)
+
+
+def _frames_or_error(path, **kwargs):
+    try:
+        return list(read_frames(path, **kwargs))
+    except LogFormatError as exc:
+        return ("error", str(exc))
+
+
+#: /can/frames messages that are valid frames in another layout than write_frame's, or
+#: are not frames: the compiled reader hands them to the Python parser, and the results agree.
+ODD_FRAME_MESSAGES = [
+    b'{"t_ns": 5, "id": 1, "id_hex": "1", "dlc": 1, "data": "ab", "extended": false, '
+    b'"error": false, "remote": false, "channel": "x"}',
+    b'{"id":2,"t_ns":6,"id_hex":"2","dlc":0,"data":"","extended":false,"error":false,'
+    b'"remote":false,"channel":""}',
+    b'{"t_ns":7,"id":3,"id_hex":"3","dlc":1,"data":"AB","extended":false,"error":false,'
+    b'"remote":false,"channel":"x"}',  # upper-case data: json path, bytes.fromhex
+    b'{"t_ns":8,"id":4,"id_hex":"4","dlc":1,"data":"ab","extended":false,"error":false,'
+    b'"remote":false,"channel":"a b"}',  # a blank in the name
+    b'{"t_ns":12345678901234567890,"id":5,"id_hex":"5","dlc":0,"data":"","extended":false,'
+    b'"error":false,"remote":false,"channel":""}',  # 20 digits
+    b'{"t_ns":9,"id":6,"id_hex":"6","dlc":1,"data":"abc","extended":false,"error":false,'
+    b'"remote":false,"channel":""}',  # odd hex: an error
+    b'{"t_ns":9,"id":7,"id_hex":"7","dlc":2,"data":"ab","extended":false,"error":false,'
+    b'"remote":false,"channel":""}',  # dlc mismatch: an error
+    b'{"t_ns":9,"id":8,"id_hex":"8","dlc":1,"data":"ab","extended":1,"error":false,'
+    b'"remote":false,"channel":""}',  # wrong type: an error
+    b'not json',
+]
+
+
+def test_compiled_frame_reader_equals_the_python_parser(tmp_path, vehicle, monkeypatch):
+    frames = special_frames()
+    rng = random.Random(3)
+    for extra in [[], *[[m] for m in ODD_FRAME_MESSAGES], ODD_FRAME_MESSAGES[:5]]:
+        path = tmp_path / "odd.mcap"
+        with McapLog.open(path, vehicle, "t") as log:
+            other = log.add_topic("/other", "airbrake_diag.HealthEvent")
+            for k, f in enumerate(frames):
+                log.write_frame(f)
+                if k % 7 == 0:
+                    log.write_raw(other, f.t_ns, b'{"t_ns":1}')
+                if k == 100:
+                    for m in extra:
+                        log.write_raw(log.topics[TOPIC_FRAMES], f.t_ns, m)
+                if rng.random() < 0.05:
+                    log.flush()  # chunk boundaries anywhere
+        assert _frames_or_error(path) == _python_frames(path, monkeypatch), extra
+    # a replay log (frames and records, many chunks) and a truncated file
+    for path in sorted((Path(__file__).resolve().parent.parent / "replay_logs").glob("*.mcap")):
+        fast = _frames_or_error(path)
+        assert isinstance(fast, list) and fast == _python_frames(path, monkeypatch)
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[:len(data) * 2 // 3])
+    assert _frames_or_error(cut, allow_truncated=True) == _python_frames(
+        cut, monkeypatch, allow_truncated=True)
+    assert _frames_or_error(cut)[0] == "error"
+
+
+def test_compiled_frame_reader_on_random_json(tmp_path, vehicle, monkeypatch):
+    """Frame messages with random single-byte damage: the same frames or the same error."""
+    rng = random.Random(11)
+    good = special_frames()[:40]
+    for trial in range(30):
+        path = tmp_path / f"fuzz{trial}.mcap"
+        with McapLog.open(path, vehicle, "t") as log:
+            cid = log.topics[TOPIC_FRAMES]
+            for f in good:
+                log.write_frame(f)
+            buf = io.BytesIO()
+            probe = McapLog(buf, vehicle, "t")
+            probe.write_frame(good[rng.randrange(len(good))])
+            text = bytearray(_last_message(probe))
+            at = rng.randrange(len(text))
+            text[at] = rng.choice(b'0129af"{},:-. \\tnx')
+            log.write_raw(cid, 10**9, bytes(text))
+        assert _frames_or_error(path) == _python_frames(path, monkeypatch), bytes(text)
+
+
+def _last_message(log: McapLog) -> bytes:
+    log.close()
+    return [m for m in iter_messages_of(log)][-1]
+
+
+def iter_messages_of(log: McapLog) -> list[bytes]:
+    raw = log._w._stream.getvalue()
+    return [m.data for _, _, m in make_reader(io.BytesIO(raw)).iter_messages()]

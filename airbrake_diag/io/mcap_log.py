@@ -24,6 +24,9 @@ Reading: :func:`read_frames` and :func:`iter_messages` use :class:`_Scanner`, a 
 that checks every record length against the file size before reading it, so a file cut by
 kill -9 or a full disk yields exactly its complete records and then reports where it stopped
 (the mcap package's stream reader returns short reads for a record cut in the middle).
+:func:`read_frames` parses each chunk's frame messages in one compiled call
+(:mod:`airbrake_diag.io.mcap_chunks`, ~10x cheaper than a regex per message); a message in any
+other layout goes through :func:`frame_from_json`, so the frames and errors are the same.
 :func:`recover` rewrites what the scanner finds into a new, complete file.
 
 Threads: a :class:`McapLog` belongs to one thread (the daemon's writer thread).
@@ -43,6 +46,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import numpy as np
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -878,6 +882,9 @@ class _Scanner:
         self.good_bytes = 0
         self.chunks = 0
         self.skipped_chunks = 0
+        #: when set (by :func:`read_frames`), a chunk's messages of this channel are parsed by
+        #: the compiled frame reader into one ``("frames", frames, error, in_order)`` item
+        self.frames_cid: int | None = None
 
     def _fail(self, offset: int, what: str) -> None:
         self.stop_reason = f"{what} at byte {offset}"
@@ -976,6 +983,10 @@ class _Scanner:
             raise ValueError(f"chunk is {len(raw)} bytes, header says {usize}")
         if ucrc and zlib.crc32(raw) != ucrc:
             raise ValueError("chunk CRC mismatch")
+        if self.frames_cid is not None:
+            fast = _frames_of_chunk(raw, self.frames_cid)
+            if fast is not None:
+                return [fast]
         items = []
         pos, n = 0, len(raw)
         unpack_head = _REC_HEAD.unpack_from
@@ -1151,6 +1162,49 @@ def frame_from_json(data: bytes) -> RawFrame:
     return RawFrame(t, a, payload, ext, err, rtr, ch)
 
 
+def _frames_of_chunk(raw: bytes, cid: int) -> tuple | None:
+    """``("frames", frames, error, in_order)``: the frames of channel ``cid`` in the
+    uncompressed chunk ``raw`` by the compiled reader (:mod:`~airbrake_diag.io.mcap_chunks`),
+    each as :func:`frame_from_json` makes it; ``error`` is None or the ``ValueError`` of the
+    first message that does not parse (``frames`` are those before it); ``in_order``: their
+    times are known not to decrease. None: read the chunk the Python way."""
+    from airbrake_diag.io.mcap_chunks import SCAN_OK, scan_frame_chunk
+
+    (code, n, t, a, flags, dlen, dbuf, ok, c0, c1, name, names,
+     in_order) = scan_frame_chunk(np.frombuffer(raw, np.uint8), cid)
+    if code != SCAN_OK:
+        return None
+    if n == 0:
+        return ("frames", [], None, True)
+    data = dbuf.tobytes()
+    ends = np.cumsum(dlen)
+    chans = [raw[i:j].decode("ascii") for i, j in names.tolist()]
+    ext = (flags & 1).astype(bool).tolist()
+    err = (flags & 2).astype(bool).tolist()
+    rtr = (flags & 4).astype(bool).tolist()
+    if ok.all() and name.min() >= 0:
+        return ("frames", [
+            RawFrame(ti, ai, data[e - d:e], x, r, m, chans[k])
+            for ti, ai, e, d, x, r, m, k in zip(t.tolist(), a.tolist(), ends.tolist(),
+                                                dlen.tolist(), ext, err, rtr, name.tolist(),
+                                                strict=True)], None, bool(in_order))
+    frames: list[RawFrame] = []
+    ok_l, c0_l, c1_l, name_l = ok.tolist(), c0.tolist(), c1.tolist(), name.tolist()
+    t_l, a_l, e_l, d_l = t.tolist(), a.tolist(), ends.tolist(), dlen.tolist()
+    for i in range(n):
+        if ok_l[i]:
+            k = name_l[i]
+            ch = chans[k] if k >= 0 else raw[c0_l[i]:c1_l[i]].decode("ascii")
+            frames.append(RawFrame(t_l[i], a_l[i], data[e_l[i] - d_l[i]:e_l[i]], ext[i], err[i],
+                                   rtr[i], ch))
+        else:
+            try:
+                frames.append(frame_from_json(raw[c0_l[i]:c1_l[i]]))
+            except ValueError as exc:
+                return ("frames", frames, exc, False)
+    return ("frames", frames, None, False)
+
+
 def read_frames(path: str | Path, *, allow_truncated: bool = False) -> Iterator[RawFrame]:
     """The raw frames (``/can/frames``) of an airbrake-diag MCAP file in log-time order.
 
@@ -1176,7 +1230,12 @@ def read_frames(path: str | Path, *, allow_truncated: bool = False) -> Iterator[
         for items in scan:
             batch: list[RawFrame] = []
             for item in items:
-                if item[0] == "message":
+                if item[0] == "frames":
+                    batch.extend(item[1])
+                    if item[2] is not None:
+                        raise LogFormatError(
+                            f"{path}: /can/frames message {n + len(batch) + 1}: {item[2]}")
+                elif item[0] == "message":
                     if item[1] != frames_cid:
                         continue
                     try:
@@ -1189,11 +1248,14 @@ def read_frames(path: str | Path, *, allow_truncated: bool = False) -> Iterator[
                         raise LogFormatError(f"{path}: /can/frames is encoded as "
                                              f"{item[1].message_encoding!r}, not JSON")
                     frames_cid = item[1].id
+                    scan.frames_cid = frames_cid
                     seen_channel = True
             if not batch:
                 continue
             n += len(batch)
-            if any(a.t_ns > b.t_ns for a, b in zip(batch, batch[1:], strict=False)):
+            known_in_order = len(items) == 1 and items[0][0] == "frames" and items[0][3]
+            if not known_in_order and any(
+                    a.t_ns > b.t_ns for a, b in zip(batch, batch[1:], strict=False)):
                 batch.sort(key=_t_of)
             if pending and batch[0].t_ns >= pending_max:
                 yield from pending
