@@ -243,3 +243,59 @@ def test_can_utils_parses_what_we_write(tmp_path):
             assert "ERRORFRAME" in line
         else:
             assert fields[4:4 + frame.dlc] == [f"{b:02X}" for b in frame.data]
+
+
+# ------------------------------------------------------------------ the compiled line parser
+ODD_LINES = [
+    "(1700000000.000100) vcan0 18FF1121#7419FFFFFFFFFF09",
+    "(1700000000.000100)   vcan0 123#",  # right-aligned name
+    "(1700000000.000100) vcan0 123#R", "(1700000000.000100) vcan0 123#R4",
+    "(1700000000.000100) vcan0 20000040#0000000000000000",  # bus-off error frame
+    "(1700000000.000100) vcan0 A0000040#00", "(1700000000.000100) vcan0 1FFFFFFF#aabb",
+    "(1700000000.000100) vcan0 800#00", "(1700000000.000100) vcan0 7ff#0011",
+    "(1700000000.000100) vcan0 18FF1121#74.19.FF", "(1700000000.000100) vcan0 18FF1121#74_9",
+    "(1700000000.000100) vcan0 18FF1121#7419FFFFFFFFFF09_A",
+    "(1700000000.000100) vcan0 18FF1121#7419FFFFFFFFFF0900", "(1700000000.000100) vcan0 1#00",
+    "(1700000000.000100) vcan0 18FF1121#741", "(1700000000.000100) vcan0 18FF1121##0112",
+    "(1700000000.000100) vcan0 18FF1121#0011 R", "(1700000000.000100) vcan0 18FF1121#0011 T",
+    "(1700000000.000100)\tvcan0\t123#00", "  (1700000000.000100) vcan0 123#00  ",
+    "(1700000000.1) c 123#00", "(1700000000.123456789) c 123#00",
+    "(1700000000.1234567891) c 123#00", "(17000000001.5) c 123#00", "(9999999999.999999999) c 1#",
+    "(99999999999.5) c 123#00", "(.5) c 123#00", "(1.) c 123#00", "(1,5) c 123#00",
+    "(1.5 c 123#00", "1.5) c 123#00", "(1.5) c", "(1.5) c 123#00 x y", "", "   ", "\t",
+    "garbage", "(1.5) v\x01can 123#00", "(1.5) " + "x" * 40 + " 123#00",
+    "(1700000000.000100) can0 18FF1121#7419ffffffffff09",
+]
+
+
+def _python_read(path):
+    with open(path, encoding="ascii", errors="replace") as f:  # text lines: the reference
+        reader = CandumpReader(f)
+        return list(reader), reader.stats
+
+
+@pytest.mark.parametrize("block", [1 << 20, 64, 7])
+def test_compiled_line_parser_equals_the_text_reader(tmp_path, monkeypatch, block):
+    import airbrake_diag.io.candump as candump_module
+
+    monkeypatch.setattr(candump_module, "READ_BLOCK_BYTES", block)
+    rng = random.Random(block)
+    good = [f"({1_700_000_000 + k // 1000}.{k % 1000:06d}) {rng.choice(['vcan0', 'can1'])} "
+            f"{format_frame(f)}" for k, f in enumerate(bus_frames(200, seed=block))]
+    variants = {
+        "plain": "\n".join(good + ODD_LINES) + "\n",
+        "no final newline": "\n".join(ODD_LINES + good),
+        "crlf": "\r\n".join(good[:50] + ODD_LINES) + "\r\n",
+        "cr": "\r".join(ODD_LINES[:10] + good[:20]),
+        "mixed": "\n".join(rng.sample(good + ODD_LINES, len(good) + len(ODD_LINES))),
+    }
+    for name, text in variants.items():
+        path = tmp_path / f"{name}.log"
+        path.write_bytes(text.encode("ascii"))
+        reader = CandumpReader(path)
+        assert (list(reader), reader.stats) == _python_read(path), name
+    binary = tmp_path / "binary.log"
+    binary.write_bytes(("\n".join(good[:30]) + "\n").encode() + bytes(range(256)) + b"\n"
+                       + ("\n".join(good[30:60])).encode() + b"\xff\xfe\n")
+    reader = CandumpReader(binary)
+    assert (list(reader), reader.stats) == _python_read(binary)

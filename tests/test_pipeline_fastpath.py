@@ -8,6 +8,7 @@ import random
 from pathlib import Path
 
 import pytest
+from adversarial import adversarial_sequence, drive
 
 from airbrake_diag.canbus.codec import FrameCodec
 from airbrake_diag.pipeline import Pipeline
@@ -16,8 +17,6 @@ from airbrake_diag.replay import open_frames, vehicle_from_metadata
 from airbrake_diag.sim.frames import simulate_frames
 from airbrake_diag.sim.scenarios import build_scenario
 from airbrake_diag.vehicle import config_dir, load_vehicle
-
-from adversarial import adversarial_sequence, drive
 
 LOGS = sorted((Path(__file__).resolve().parent.parent / "replay_logs").glob("*.mcap")) + \
     sorted((Path(__file__).resolve().parent.parent / "replay_logs").glob("*.log"))

@@ -25,11 +25,14 @@ time had sub-microsecond digits).
 
 from __future__ import annotations
 
+import io
 import logging
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import BinaryIO, TextIO
+
+import numpy as np
 
 from airbrake_diag.errors import LogFormatError
 from airbrake_diag.records import RawFrame
@@ -45,6 +48,8 @@ CAN_EFF_MASK = 0x1FFFFFFF
 CAN_MAX_DLEN = 8
 #: Problems reported one by one; the rest are only counted.
 MAX_REPORTED_PROBLEMS = 20
+#: A log file is read in blocks of about this many bytes (whole lines).
+READ_BLOCK_BYTES = 1 << 20
 
 _HEX = frozenset("0123456789abcdefABCDEF")
 
@@ -209,11 +214,11 @@ class CandumpReader:
     def __iter__(self) -> Iterator[RawFrame]:
         if isinstance(self.source, (str, Path)):
             try:
-                f = open(self.source, encoding="ascii", errors="replace")  # noqa: SIM115
+                f = open(self.source, "rb")  # noqa: SIM115
             except OSError as exc:
                 raise LogFormatError(f"cannot read {self.source}: {exc.strerror}") from exc
             with f:
-                yield from self._frames(f)
+                yield from self._file_frames(f)
         else:
             yield from self._frames(self.source)
         if self.stats.skipped > len(self.stats.problems):
@@ -224,21 +229,97 @@ class CandumpReader:
         stats = self.stats
         for number, line in enumerate(lines, start=stats.lines + 1):
             stats.lines = number
-            if not line.strip():
-                continue
-            try:
-                frame = parse_line(line)
-            except CandumpLineError as exc:
-                if exc.fd:
-                    stats.fd_rejected += 1
-                else:
-                    stats.malformed += 1
-                if len(stats.problems) < self.max_reported:
-                    stats.problems.append((number, str(exc)))
-                    log.warning("%s:%d: skipped: %s", self.name, number, exc)
-                continue
-            stats.frames += 1
-            yield frame
+            frame = self._line(number, line)
+            if frame is not None:
+                yield frame
+
+    def _line(self, number: int, line: str) -> RawFrame | None:
+        """The frame of line ``number`` (counted in :attr:`stats`), None for a blank or a
+        bad line (counted, the first few reported)."""
+        stats = self.stats
+        if not line.strip():
+            return None
+        try:
+            frame = parse_line(line)
+        except CandumpLineError as exc:
+            if exc.fd:
+                stats.fd_rejected += 1
+            else:
+                stats.malformed += 1
+            if len(stats.problems) < self.max_reported:
+                stats.problems.append((number, str(exc)))
+                log.warning("%s:%d: skipped: %s", self.name, number, exc)
+            return None
+        stats.frames += 1
+        return frame
+
+    def _file_frames(self, f: BinaryIO) -> Iterator[RawFrame]:
+        """The frames of a file opened in binary mode, read in blocks of whole lines.
+
+        The same frames, counts and reports as reading it as ASCII text (undecodable bytes
+        replaced, universal newlines) line by line: a block of plain ASCII without carriage
+        returns goes through the compiled parser (:mod:`airbrake_diag.io.candump_lines`),
+        whose uncommon lines come back here; any other block is decoded and read as text.
+        ``stats`` is updated a block at a time.
+        """
+        rest = b""
+        while True:
+            chunk = f.read(READ_BLOCK_BYTES)
+            block = rest + chunk
+            if not chunk:
+                rest = b""
+            else:
+                cut = block.rfind(b"\n") + 1
+                if cut == 0:
+                    rest = block
+                    continue
+                block, rest = block[:cut], block[cut:]
+            if block:
+                yield from self._block_frames(block)
+            if not chunk:
+                return
+
+    def _block_frames(self, block: bytes) -> Iterator[RawFrame]:
+        stats = self.stats
+        raw = np.frombuffer(block, np.uint8)
+        if b"\r" in block or raw.max() >= 0x80:
+            yield from self._frames(io.StringIO(block.decode("ascii", errors="replace"),
+                                                newline=None))
+            return
+        from airbrake_diag.io.candump_lines import LINE_FRAME, LINE_PYTHON, parse_block
+
+        kind, t, a, ext, dlen, dbuf, start, stop, name, names, c0, c1 = parse_block(raw)
+        data = dbuf.tobytes()
+        ends = np.cumsum(dlen).tolist()
+        chans = [block[i:j].decode("ascii") for i, j in names.tolist()]
+        base = stats.lines
+        n = len(kind)
+        if n and (kind == LINE_FRAME).all() and name.min() >= 0:
+            frames = [RawFrame(ti, ai, data[e - d:e], x, False, False, chans[k])
+                      for ti, ai, e, d, x, k in zip(t.tolist(), a.tolist(), ends,
+                                                    dlen.tolist(), ext.tolist(),
+                                                    name.tolist(), strict=True)]
+            stats.lines = base + n
+            stats.frames += n
+            yield from frames
+            return
+        kind_l, t_l, a_l, x_l, d_l = (kind.tolist(), t.tolist(), a.tolist(), ext.tolist(),
+                                      dlen.tolist())
+        name_l, c0_l, c1_l, s_l, e_l = (name.tolist(), c0.tolist(), c1.tolist(), start.tolist(),
+                                        stop.tolist())
+        for i in range(n):
+            stats.lines = base + i + 1
+            k = kind_l[i]
+            if k == LINE_FRAME:
+                j = name_l[i]
+                ch = chans[j] if j >= 0 else block[c0_l[i]:c1_l[i]].decode("ascii")
+                stats.frames += 1
+                yield RawFrame(t_l[i], a_l[i], data[ends[i] - d_l[i]:ends[i]], x_l[i], False,
+                               False, ch)
+            elif k == LINE_PYTHON:
+                frame = self._line(base + i + 1, block[s_l[i]:e_l[i]].decode("ascii"))
+                if frame is not None:
+                    yield frame
 
 
 def read_candump(source: str | Path | TextIO) -> list[RawFrame]:
