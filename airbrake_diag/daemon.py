@@ -316,6 +316,7 @@ class DaemonStats:
     fault_edges: int = 0
     dm1_frames_sent: int = 0
     dm1_not_sent: int = 0
+    stream_errors: int = 0
     watchdog_pings: int = 0
     latency: LatencyWindow = field(default_factory=LatencyWindow)
 
@@ -404,6 +405,10 @@ class Daemon:
         The diagnostics stage (True: a default one for the vehicle; False: none).
     dm1_broadcast : bool, optional
         Send DM1 (default: the vehicle config's ``[diagnostics] dm1_broadcast``, off).
+    stream : StreamHub, optional
+        The alert stream (:class:`airbrake_diag.stream.StreamHub`, started and stopped by the
+        caller): every record list goes to its non-blocking ``publish_many``, from one thread
+        (the diagnostics thread, or the pipeline thread without diagnostics).
     """
 
     def __init__(self, vehicle: VehicleConfig, open_log: Callable[[], FrameLog], *,
@@ -414,7 +419,8 @@ class Daemon:
                  events: TextIO | None | str = "stderr",
                  queue_frames: int | None = None,
                  diagnostics: Diagnostics | bool = True,
-                 dm1_broadcast: bool | None = None) -> None:
+                 dm1_broadcast: bool | None = None,
+                 stream: Any = None) -> None:
         self.vehicle = vehicle
         self.bus_config = vehicle.bus
         if bus_factory is None and self.bus_config.interface not in SUPPORTED_INTERFACES:
@@ -432,6 +438,7 @@ class Daemon:
         self._dm1_queue: queue.Queue = queue.Queue(maxsize=4)
         self._diag_in: queue.Queue = queue.Queue(maxsize=DIAG_QUEUE_BATCHES)
         self._bus: Any = None
+        self.stream = stream
         self.stats = DaemonStats()
         self.printer = EventPrinter(sys.stderr if events == "stderr" else events)
         self.notifier = notifier if notifier is not None else SystemdNotifier()
@@ -712,6 +719,8 @@ class Daemon:
                         self._print_noteworthy(records)
                         if diag_records is not None:
                             diag_records.extend(records)
+                        elif self.stream is not None:
+                            self._publish(records)
                 if items:
                     stats.frames_processed += len(items)
                     rx_ns, frame = items[-1]
@@ -728,6 +737,8 @@ class Daemon:
                             self._print_noteworthy(records)
                             if diag_records is not None:
                                 diag_records.extend(records)
+                            elif self.stream is not None:
+                                self._publish(records)
                 if diag_records:
                     self._diag_put(diag_records)
                 if batch:
@@ -766,6 +777,8 @@ class Daemon:
                     break
                 batch: list = []
                 if records:
+                    if self.stream is not None:
+                        self._publish(records)
                     self._diagnose(records, batch)
                 if self._dm1 is not None and self._clock_ref is not None:
                     self._dm1_due(batch)
@@ -796,6 +809,17 @@ class Daemon:
         if extra:
             batch.append(_DiagBatch(extra))
             self._print_edges(extra)
+            if self.stream is not None:
+                self._publish(extra)
+
+    def _publish(self, records: list) -> None:
+        """Records to the alert stream; its trouble is counted, never raised."""
+        try:
+            self.stream.publish_many(records)
+        except Exception as exc:  # noqa: BLE001 - the stream must not stop the daemon
+            self.stats.stream_errors += 1
+            if self.stats.stream_errors == 1:
+                self.printer.line(f"error: alert stream: {_describe(exc)} (counted from now)")
 
     def _diagnose_end(self, batch: list) -> None:
         try:

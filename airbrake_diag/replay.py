@@ -109,7 +109,8 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
                   progress: Progress | None = None, total: int | None = None,
                   progress_every: int = PROGRESS_EVERY_FRAMES,
                   diagnostics: Diagnostics | None = None,
-                  on_diagnostics: Callable[[list, int], None] | None = None) -> ReplaySummary:
+                  on_diagnostics: Callable[[list, int], None] | None = None,
+                  on_records: Callable[[list], None] | None = None) -> ReplaySummary:
     """Run ``frames`` through ``pipeline`` (and its records through ``diagnostics``); write
     frames and records to ``log``.
 
@@ -133,6 +134,9 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
     on_diagnostics : callable(records, t0_ns), optional
         Called with every non-empty list of diagnostics records (e.g. to print fault edges)
         and the frame time of the first record [ns].
+    on_records : callable(records), optional
+        Called with every non-empty record list, the pipeline's and then the diagnostics'
+        (e.g. the alert stream's ``publish_many``).
 
     Returns
     -------
@@ -164,10 +168,14 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
                 write_records(records)
             else:
                 _count(per_type, records)
+            if on_records is not None:
+                on_records(records)
             if consume is not None:
                 extra = consume(records)
                 if extra:
                     _diag_out(extra, write_diag, per_type, on_diagnostics, diagnostics)
+                    if on_records is not None:
+                        on_records(extra)
         n += 1
         if first is None:
             first = frame.t_ns
@@ -179,6 +187,8 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
         extra = diagnostics.finish(last)
         if extra:
             _diag_out(extra, write_diag, per_type, on_diagnostics, diagnostics)
+            if on_records is not None:
+                on_records(extra)
     wall = clock() - wall0
     if progress is not None:
         progress(n, total)
@@ -339,6 +349,7 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
                 sleep: Callable[[float], None] = time.sleep,
                 compression: str = "zstd", diagnostics: bool = False,
                 on_diagnostics: Callable[[list, int], None] | None = None,
+                on_records: Callable[[list], None] | None = None,
                 ) -> tuple[ReplaySummary, FrameSource, VehicleConfig]:
     """Replay the log ``in_path`` into a new MCAP ``out_path`` (and/or onto ``bus``).
 
@@ -367,7 +378,7 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
                                 realtime=realtime, clock=clock, sleep=sleep,
                                 progress=progress, total=source.total,
                                 diagnostics=Diagnostics(vehicle) if diagnostics else None,
-                                on_diagnostics=on_diagnostics)
+                                on_diagnostics=on_diagnostics, on_records=on_records)
     finally:
         if log is not None:
             log.close()

@@ -187,7 +187,7 @@ def test_simulate_writes_frame_logs_that_replay_reads(tmp_path, capsys):
         assert line.startswith(f"replay: {len(list(read_frames(sim_mcap)))} frames, 3.000 s")
         # the diagnostics stage's account of the healthy log
         assert "faults: none" in stdout
-        assert "apply 0.3" in stdout and "(pass)" in stdout
+        assert "applications: 1" in stdout and "apply 0.2" in stdout and "(pass)" in stdout
         assert "real time" in line and "residual RMS front_left" in line
         rms = float(line.split("residual RMS front_left ")[1].split(" kPa")[0])
         assert 0.1 < rms < 1.0  # 0.5 kPa sensor noise

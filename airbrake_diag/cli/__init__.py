@@ -21,6 +21,7 @@ import numpy as np
 from airbrake_diag.model.brake import BrakeModel, SeriesResult
 from airbrake_diag.model.params import ModelParams, load_params
 from airbrake_diag.sim.scenarios import InputSeries
+from airbrake_diag.errors import AirbrakeDiagError
 from airbrake_diag.units import KPA_PA, PSI_PA
 
 #: FMVSS 121 S5.3.3: each chamber reaches 60 psi within 0.45 s of the first movement of the
@@ -264,3 +265,50 @@ __all__ = [
     "nonnegative_float", "positive_float", "probability", "response_times", "run_model",
     "summary_lines",
 ]
+
+
+# ------------------------------------------------------------------ the alert stream
+def add_serve_arguments(parser) -> None:
+    """``--serve [HOST:]PORT`` and ``--token`` for the WebSocket alert stream."""
+    group = parser.add_argument_group("alert stream (WebSocket, docs/stream.md)")
+    group.add_argument("--serve", metavar="[HOST:]PORT",
+                       help="serve the alert stream (and the inspector page) on this port; "
+                            "HOST defaults to 127.0.0.1, any other address needs --token")
+    group.add_argument("--token", metavar="SECRET",
+                       help="the token clients must present (default $AIRBRAKE_STREAM_TOKEN)")
+
+
+def parse_serve(text: str) -> tuple[str, int]:
+    """``PORT`` or ``HOST:PORT`` (``[v6]:PORT``) -> (host, port)."""
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = "127.0.0.1", text
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        value = int(port)
+    except ValueError:
+        raise AirbrakeDiagError(f"--serve {text!r}: PORT must be a number") from None
+    if not 0 <= value <= 65535:
+        raise AirbrakeDiagError(f"--serve {text!r}: PORT must be 0..65535")
+    return host, value
+
+
+def start_stream(args, vehicle):
+    """The started :class:`~airbrake_diag.stream.StreamHub` of ``--serve``, or None."""
+    import os
+
+    if getattr(args, "serve", None) is None:
+        if getattr(args, "token", None):
+            raise AirbrakeDiagError("--token applies to --serve only")
+        return None
+    from airbrake_diag.errors import ConfigError
+    from airbrake_diag.stream import StreamError, StreamHub
+
+    host, port = parse_serve(args.serve)
+    token = args.token or os.environ.get("AIRBRAKE_STREAM_TOKEN") or None
+    try:
+        hub = StreamHub(host, port, token=token, chambers=[c.id for c in vehicle.chambers])
+        hub.start()
+    except (ConfigError, StreamError, OSError) as exc:
+        raise AirbrakeDiagError(f"alert stream: {exc}") from exc
+    return hub

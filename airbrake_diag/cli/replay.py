@@ -11,6 +11,7 @@ import argparse
 import sys
 import time
 
+from airbrake_diag.cli import add_serve_arguments, start_stream
 from airbrake_diag.errors import AirbrakeDiagError
 
 #: The progress bar is redrawn at most this often [s].
@@ -42,6 +43,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                              "or faults)")
     parser.add_argument("--quiet-faults", action="store_true",
                         help="do not print fault edges as they happen")
+    add_serve_arguments(parser)
+    parser.add_argument("--linger", metavar="S", type=float, default=0.0,
+                        help="with --serve: keep serving this long after the last frame "
+                             "(default 0; Ctrl-C ends it early)")
     progress = parser.add_mutually_exclusive_group()
     progress.add_argument("--progress", action="store_true", dest="force_progress",
                           help="show a progress bar on stderr even when it is not a terminal")
@@ -123,12 +128,21 @@ def run(args: argparse.Namespace) -> int:
     if args.summary is not None and args.no_diagnostics:
         raise AirbrakeDiagError("--summary needs the diagnostics stage (drop --no-diagnostics)")
     printer = None if args.quiet_faults else EdgePrinter(sys.stdout, bar)
+    hub = start_stream(args, vehicle or _vehicle_of(args.input))
+    if hub is not None:
+        print(f"alert stream on {hub.url}", flush=True)
     try:
         summary, source, used = replay_file(args.input, args.out, vehicle,
                                             realtime=args.realtime, bus=bus, progress=bar,
                                             software_version=__version__,
                                             diagnostics=not args.no_diagnostics,
-                                            on_diagnostics=printer)
+                                            on_diagnostics=printer,
+                                            on_records=hub.publish_many if hub else None)
+        if hub is not None and args.linger > 0:
+            try:
+                time.sleep(args.linger)
+            except KeyboardInterrupt:
+                pass
     except _can_errors() as exc:
         raise AirbrakeDiagError(f"sending to {args.interface}:{bus.channel_info}: "
                                 f"{exc}") from exc
@@ -137,6 +151,8 @@ def run(args: argparse.Namespace) -> int:
             bar.end()
         if bus is not None:
             bus.shutdown()
+        if hub is not None:
+            hub.stop()
     stats = source.candump_stats
     if stats is not None and stats.skipped:
         print(f"airbrake-diag replay: {args.input}: {stats.summary()}", file=sys.stderr)
@@ -220,6 +236,15 @@ def write_summary_json(path: str, summary, source: str) -> None:
 
 def _nan_free(value):
     raise TypeError(f"not JSON: {value!r}")
+
+
+def _vehicle_of(path: str):
+    """The vehicle a log will be replayed with (for the stream's chamber list)."""
+    from airbrake_diag.replay import open_frames, vehicle_from_metadata
+    from airbrake_diag.vehicle import load_vehicle
+
+    embedded = vehicle_from_metadata(open_frames(path).metadata, str(path))
+    return embedded[0] if embedded is not None else load_vehicle(None)
 
 
 def _can_errors() -> tuple[type[BaseException], ...]:

@@ -1,0 +1,475 @@
+#!/usr/bin/env python3
+"""Detection benchmark: the diagnostics stage against the simulator's ground truth.
+
+Run ``.venv/bin/python benchmarks/bench_detection.py`` (about 10 minutes on two cores); it
+rewrites ``docs/detection.md`` with the tables below and prints them. ``--quick`` runs a small
+matrix (a smoke test, not the table), ``--jobs N`` sets the worker processes, ``--json FILE``
+also saves every run's result.
+
+The matrix (every run: the bench vehicle, one Type-20 chamber; the plant is the thesis model
+with every Table I value of the valve and chamber perturbed by up to 5 % (its own seed),
+0.3 kPa sensor noise on top of the DBC's 0.1 kPa resolution, frames through the same
+``Pipeline`` + ``Diagnostics`` as ``airbrake-diag replay``):
+
+* fault-free operation for at least one hour: inspection sequences (``snap_cycles``, five
+  snap full applications held 2 s) at 60, 70, 80, 90 and 100 psig with a reservoir supply
+  (compressor off: the applied-leakage test's condition), the thesis' periodic application
+  and a staircase of partial applications; counted: every fault raised (false alarms);
+* push-rod stroke at shoe contact from 25.4 to 63.5 mm (CVSA Type-20 limit 44.5 mm; 1/4 in
+  past it is 50.8 mm): detection of PUSHROD_OUT_OF_ADJUSTMENT, latency in full applications
+  and seconds, and the stroke estimate's error;
+* leaks of 1 to 20 psi/min applied leakage (limit 3 psi/min), reservoir supply, and the same
+  with a regulated supply (where the leak cannot be seen);
+* flow-area restrictions 0.3 to 0.8;
+* FMVSS 121 timing verdicts of every judged application against the verdicts the same
+  criteria give on the plant's true (noise-free) chamber pressure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from collections import Counter, defaultdict
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from airbrake_diag import __version__  # noqa: E402
+from airbrake_diag.diagnostics.applications import ApplicationDetector  # noqa: E402
+from airbrake_diag.diagnostics.engine import ApplicationReport, Diagnostics  # noqa: E402
+from airbrake_diag.diagnostics.faults import FaultEdge  # noqa: E402
+from airbrake_diag.pipeline import Pipeline  # noqa: E402
+from airbrake_diag.sim.faults import FaultSpec, apply_to_params  # noqa: E402
+from airbrake_diag.sim.frames import simulate_frames  # noqa: E402
+from airbrake_diag.sim.scenarios import partial, periodic, snap_cycles  # noqa: E402
+from airbrake_diag.sim.sensors import SensorSpec  # noqa: E402
+from airbrake_diag.units import PSI_PA  # noqa: E402
+from airbrake_diag.vehicle import load_vehicle  # noqa: E402
+
+PSI_KPA = PSI_PA / 1000.0
+TYPE20_LIMIT_MM = 44.45           # 1 3/4 in (configs/chamber_types.toml rounds it to 44.5)
+QUARTER_PAST_MM = 50.8            # 1/4 in past it: 2 in
+SUPPLIES_PSIG = (60.0, 70.0, 80.0, 90.0, 100.0)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One simulated run."""
+
+    group: str                 # fault_free | stroke | leak | leak_regulated | flow
+    scenario: str              # snap_cycles | periodic | partial
+    supply_psig: float
+    seed: int
+    stroke_mm: float = 25.4
+    leak_psi_min: float = 0.0
+    flow_scale: float = 1.0
+    reservoir: bool = True
+    cycles: int = 5
+    noise_kpa: float = 0.3
+
+
+def build_cases(quick: bool) -> list[Case]:
+    cases: list[Case] = []
+    if quick:
+        return [Case("fault_free", "snap_cycles", 90.0, 1, cycles=3),
+                Case("stroke", "snap_cycles", 100.0, 2, stroke_mm=50.8, cycles=3),
+                Case("leak", "snap_cycles", 90.0, 3, leak_psi_min=6.0, cycles=3),
+                Case("flow", "snap_cycles", 80.0, 4, flow_scale=0.5, cycles=3)]
+    seed = 100
+    # fault-free: 5 supplies x 30 seeds of a 5-application inspection sequence (~23 s each)
+    # plus periodic and partial applications: > 1 h in all
+    for k in range(30):
+        for s in SUPPLIES_PSIG:
+            seed += 1
+            cases.append(Case("fault_free", "snap_cycles", s, seed))
+    for k in range(12):
+        seed += 1
+        cases.append(Case("fault_free", "periodic", 70.0 + 10 * (k % 3), seed, reservoir=False))
+        seed += 1
+        cases.append(Case("fault_free", "partial", 90.0 + 10 * (k % 2), seed, reservoir=False))
+    for stroke in (25.4, 32.0, 38.0, 44.5, 47.6, 50.8, 57.2, 63.5):
+        for s in SUPPLIES_PSIG:
+            for rep in range(2):
+                seed += 1
+                cases.append(Case("stroke", "snap_cycles", s, seed, stroke_mm=stroke))
+    for leak in (1.0, 2.0, 4.0, 6.0, 10.0, 20.0):
+        for s in SUPPLIES_PSIG:
+            seed += 1
+            cases.append(Case("leak", "snap_cycles", s, seed, leak_psi_min=leak))
+    for leak in (6.0, 20.0):
+        for s in (80.0, 100.0):
+            seed += 1
+            cases.append(Case("leak_regulated", "snap_cycles", s, seed, leak_psi_min=leak,
+                              reservoir=False))
+    for flow in (0.3, 0.5, 0.6, 0.8):
+        for s in SUPPLIES_PSIG:
+            seed += 1
+            cases.append(Case("flow", "snap_cycles", s, seed, flow_scale=flow))
+    return cases
+
+
+def _inputs(case: Case, params):
+    if case.scenario == "snap_cycles":
+        return snap_cycles(params, case.supply_psig, cycles=case.cycles)
+    if case.scenario == "periodic":
+        return periodic(params, case.supply_psig, cycles=10)
+    return partial(params, case.supply_psig)
+
+
+def _truth_verdicts(vehicle, inputs, truth_t, truth_kpa) -> list:
+    """The FMVSS applications the same criteria find on the plant's true pressure."""
+    det = ApplicationDetector("truth")
+    out = []
+    for i in range(len(truth_t)):
+        app = det.update(int(round(truth_t[i] * 1e9)), float(inputs.pedal_force_n[i]),
+                         float(inputs.plunger_m[i]) * 1e3, float(truth_kpa[i]))
+        if app is not None:
+            out.append(app)
+    app = det.flush(int(round(truth_t[-1] * 1e9)))
+    if app is not None:
+        out.append(app)
+    return out
+
+
+def run_case(case: Case) -> dict:
+    """Simulate one case and run it through Pipeline + Diagnostics; the result as a dict."""
+    cpu0 = time.process_time()
+    vehicle = load_vehicle()
+    chamber = vehicle.chambers[0]
+    base = vehicle.model_for(chamber)
+    plant = base
+    if case.reservoir:
+        plant = plant.replace_section("supply", mode="reservoir", compressor_enabled=False,
+                                      reservoir_initial_pa=base.flow.p_atm_pa
+                                      + case.supply_psig * PSI_PA)
+    spec = FaultSpec(pushrod_contact_stroke_m=case.stroke_mm * 1e-3,
+                     leak_rate_psi_per_min=case.leak_psi_min or None,
+                     flow_area_scale=case.flow_scale, perturb_fraction=0.05, seed=case.seed)
+    plant = apply_to_params(plant, spec)
+    inputs = _inputs(case, base)
+    bus = simulate_frames(vehicle, inputs, {chamber.id: plant},
+                          SensorSpec(noise_std=case.noise_kpa), seed=case.seed)
+    truth_apps = _truth_verdicts(vehicle, inputs, bus.truth_t_s[chamber.id],
+                                 bus.truth_kpa[chamber.id])
+    cpu_sim = time.process_time() - cpu0
+    pipeline = Pipeline(vehicle)
+    diag = Diagnostics(vehicle)
+    edges: list[FaultEdge] = []
+    reports: list[ApplicationReport] = []
+    cpu1 = time.process_time()
+    for frame in bus.frames:
+        for r in diag.consume(pipeline.step(frame)):
+            if type(r) is FaultEdge:
+                edges.append(r)
+            elif type(r) is ApplicationReport:
+                reports.append(r)
+    for r in diag.finish(bus.frames[-1].t_ns):
+        if type(r) is ApplicationReport:
+            reports.append(r)
+        elif type(r) is FaultEdge:
+            edges.append(r)
+    cpu_diag = time.process_time() - cpu1
+    t0 = bus.frames[0].t_ns
+    duration = (bus.frames[-1].t_ns - t0) * 1e-9
+    est = diag.estimates().get(chamber.id, {})
+    apps = []
+    for rep in reports:
+        a = rep.application
+        truth = min(truth_apps, key=lambda x: abs(x.t_start_ns - (a.t_start_ns - t0)
+                                                  - int(round(bus.truth_t_s[chamber.id][0]
+                                                              * 1e9))), default=None)
+        apps.append({
+            "start_s": (a.t_start_ns - t0) * 1e-9, "end_s": (a.t_end_ns - t0) * 1e-9,
+            "full": a.rapid_apply and a.peak_kpa >= 20 * PSI_KPA,
+            "apply_verdict": a.apply_verdict, "release_verdict": a.release_verdict,
+            "apply_s": a.apply_time_s, "release_s": a.release_time_s,
+            "truth_apply_verdict": truth.apply_verdict if truth else None,
+            "truth_release_verdict": truth.release_verdict if truth else None,
+            "truth_apply_s": truth.apply_time_s if truth else None,
+            "stroke_mm": rep.stroke_mm, "fit_stroke_mm": rep.fit_stroke_mm,
+            "leak_psi_min": rep.leak_psi_min, "flow_scale": rep.flow_scale})
+    return {"case": asdict(case), "duration_s": duration, "cpu_sim_s": cpu_sim,
+            "cpu_diag_s": cpu_diag, "frames": len(bus.frames),
+            "edges": [{"code": e.code, "raised": e.raised, "t_s": (e.t_ns - t0) * 1e-9,
+                       "detail": e.detail} for e in edges],
+            "applications": apps, "estimates": est}
+
+
+# ------------------------------------------------------------------ aggregation
+def _raised(result: dict, code: str) -> dict | None:
+    return next((e for e in result["edges"] if e["raised"] and e["code"] == code), None)
+
+
+def _latency(result: dict, edge: dict) -> tuple[int, float]:
+    """(full applications completed up to the edge, seconds from the first application)."""
+    apps = result["applications"]
+    n = sum(1 for a in apps if a["full"] and a["end_s"] <= edge["t_s"] + 1e-6)
+    first = apps[0]["start_s"] if apps else 0.0
+    return n, edge["t_s"] - first
+
+
+def aggregate(results: list[dict]) -> dict:
+    by = defaultdict(list)
+    for r in results:
+        by[r["case"]["group"]].append(r)
+    out: dict = {}
+    ff = by["fault_free"]
+    hours = sum(r["duration_s"] for r in ff) / 3600.0
+    alarms = Counter(e["code"] for r in ff for e in r["edges"] if e["raised"])
+    out["fault_free"] = {"runs": len(ff), "hours": hours, "alarms": dict(alarms),
+                         "false_alarms": sum(alarms.values()),
+                         "per_hour": sum(alarms.values()) / hours if hours else math.nan}
+    # stroke
+    rows = []
+    strokes = sorted({r["case"]["stroke_mm"] for r in by["stroke"]})
+    errs_final, errs_first = [], []
+    for s in strokes:
+        rs = [r for r in by["stroke"] if r["case"]["stroke_mm"] == s]
+        flagged = [r for r in rs if _raised(r, "PUSHROD_OUT_OF_ADJUSTMENT")]
+        lat = [_latency(r, _raised(r, "PUSHROD_OUT_OF_ADJUSTMENT")) for r in flagged]
+        finals = [r["estimates"]["stroke_mm"] - s for r in rs]
+        firsts = [next((a["stroke_mm"] - s for a in r["applications"]
+                        if a["fit_stroke_mm"] is not None), math.nan) for r in rs]
+        errs_final += finals
+        errs_first += firsts
+        other = Counter(e["code"] for r in rs for e in r["edges"]
+                        if e["raised"] and e["code"] != "PUSHROD_OUT_OF_ADJUSTMENT")
+        rows.append({"stroke_mm": s, "runs": len(rs), "flagged": len(flagged),
+                     "max_apps": max((n for n, _ in lat), default=None),
+                     "max_s": max((t for _, t in lat), default=None),
+                     "rms_err_mm": float(np.sqrt(np.mean(np.square(finals)))),
+                     "max_abs_err_mm": float(np.max(np.abs(finals))),
+                     "rms_err_first_mm": float(np.sqrt(np.nanmean(np.square(firsts)))),
+                     "other": dict(other)})
+    in_range = [r for r in by["stroke"] if 25.0 <= r["case"]["stroke_mm"] <= 64.0]
+    out["stroke"] = {"rows": rows,
+                     "rms_err_mm": float(np.sqrt(np.mean(np.square(
+                         [r["estimates"]["stroke_mm"] - r["case"]["stroke_mm"]
+                          for r in in_range])))),
+                     "rms_err_first_mm": float(np.sqrt(np.nanmean(np.square(errs_first))))}
+    # leak
+    for group in ("leak", "leak_regulated"):
+        rows = []
+        for size in sorted({r["case"]["leak_psi_min"] for r in by[group]}):
+            rs = [r for r in by[group] if r["case"]["leak_psi_min"] == size]
+            flagged = [r for r in rs if _raised(r, "LEAK")]
+            lat = [_latency(r, _raised(r, "LEAK")) for r in flagged]
+            est = [r["estimates"]["leak_psi_min_at_90psi"] for r in rs]
+            other = Counter(e["code"] for r in rs for e in r["edges"]
+                            if e["raised"] and e["code"] != "LEAK")
+            rows.append({"leak_psi_min": size, "runs": len(rs), "flagged": len(flagged),
+                         "max_apps": max((n for n, _ in lat), default=None),
+                         "max_s": max((t for _, t in lat), default=None),
+                         "mean_est": float(np.mean(est)),
+                         "rms_err": float(np.sqrt(np.mean(np.square(np.array(est) - size)))),
+                         "observable": sum(bool(r["estimates"]["leak_observable"])
+                                           for r in rs),
+                         "other": dict(other)})
+        out[group] = rows
+    # flow
+    rows = []
+    for flow in sorted({r["case"]["flow_scale"] for r in by["flow"]}):
+        rs = [r for r in by["flow"] if r["case"]["flow_scale"] == flow]
+        codes = Counter(e["code"] for r in rs for e in r["edges"] if e["raised"])
+        lat = [_latency(r, _raised(r, "RESTRICTED_FLOW")) for r in rs
+               if _raised(r, "RESTRICTED_FLOW")]
+        est = [r["estimates"]["flow_scale"] for r in rs]
+        rows.append({"flow_scale": flow, "runs": len(rs),
+                     "restricted": codes.get("RESTRICTED_FLOW", 0),
+                     "slow_apply": codes.get("SLOW_APPLY", 0),
+                     "slow_release": codes.get("SLOW_RELEASE", 0),
+                     "leak": codes.get("LEAK", 0),
+                     "max_apps": max((n for n, _ in lat), default=None),
+                     "mean_est": float(np.mean(est)), "other": {
+                         k: v for k, v in codes.items()
+                         if k not in ("RESTRICTED_FLOW", "SLOW_APPLY", "SLOW_RELEASE")}})
+    out["flow"] = rows
+    # timing verdicts
+    agree = Counter()
+    for r in results:
+        for a in r["applications"]:
+            for phase in ("apply", "release"):
+                mine, truth = a[f"{phase}_verdict"], a[f"truth_{phase}_verdict"]
+                if truth is None:
+                    continue
+                agree[(phase, mine == truth, truth)] += 1
+    out["timing"] = {f"{p}|{'agree' if ok else 'disagree'}|{t}": n
+                     for (p, ok, t), n in sorted(agree.items())}
+    cpu = sum(r["cpu_diag_s"] for r in results)
+    log_s = sum(r["duration_s"] for r in results)
+    out["cost"] = {"log_s": log_s, "cpu_pipeline_diag_s": cpu,
+                   "realtime_factor": log_s / cpu if cpu else math.inf,
+                   "cpu_sim_s": sum(r["cpu_sim_s"] for r in results)}
+    return out
+
+
+# ------------------------------------------------------------------ the table
+def _fmt(v, spec=".1f"):
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def render(agg: dict, meta: dict) -> str:
+    ff = agg["fault_free"]
+    st = agg["stroke"]
+    lines = [
+        "# Detection benchmark",
+        "",
+        "Regenerate: `.venv/bin/python benchmarks/bench_detection.py` (rewrites this file).",
+        f"Measured {meta['date']} on {meta['machine']}, airbrake-diag {meta['version']}, "
+        f"{meta['runs']} simulated runs, {meta['log_h']:.2f} h of log in all, "
+        f"{meta['wall_s']:.0f} s wall with {meta['jobs']} worker(s).",
+        "",
+        "Every run: the bench vehicle (one Type-20 chamber, limit 44.5 mm); the plant is the "
+        "thesis model with every Table I value of the valve and chamber perturbed by up to 5 % "
+        "(own seed); 0.3 kPa sensor noise and the DBC's 0.1 kPa resolution; frames through "
+        "`Pipeline` and `Diagnostics` as in `airbrake-diag replay`. Inspection sequences: "
+        "five snap full applications held 2 s, 2 s apart, reservoir supply with the compressor "
+        "off, at 60-100 psig. Latency counts full (rapid, >= 20 psig) applications completed "
+        "when the fault was raised, and seconds from the first application.",
+        "",
+        "## Targets",
+        "",
+        "| target | measured | met |",
+        "|---|---|---|",
+    ]
+    fa = ff["false_alarms"]
+    lines.append(f"| zero false alarms over >= 1 h of perturbed fault-free operation | "
+                 f"{fa} in {ff['hours']:.2f} h ({ff['runs']} runs) | "
+                 f"{'yes' if fa == 0 and ff['hours'] >= 1.0 else 'NO'} |")
+    past = [r for r in st["rows"] if r["stroke_mm"] >= QUARTER_PAST_MM - 1e-6]
+    ok = all(r["flagged"] == r["runs"] and (r["max_apps"] or 99) <= 3 for r in past)
+    lines.append(f"| every stroke >= 1/4 in past the limit flagged within 3 full applications "
+                 f"| {sum(r['flagged'] for r in past)}/{sum(r['runs'] for r in past)} flagged, "
+                 f"at most {max((r['max_apps'] or 0 for r in past), default=0)} applications | "
+                 f"{'yes' if ok else 'NO'} |")
+    lines.append(f"| stroke error <= 3.8 mm RMS over 25-64 mm (SAE J1953) | "
+                 f"{st['rms_err_mm']:.2f} mm RMS after five applications, "
+                 f"{st['rms_err_first_mm']:.2f} mm after the first | "
+                 f"{'yes' if st['rms_err_mm'] <= 3.8 else 'NO'} |")
+    big = [r for r in agg["leak"] if r["leak_psi_min"] > 3.0]
+    ok = all(r["flagged"] == r["runs"] and (r["max_apps"] or 99) <= 5 for r in big)
+    lines.append(f"| leaks above 3 psi/min flagged within 5 applications (reservoir supply) | "
+                 f"{sum(r['flagged'] for r in big)}/{sum(r['runs'] for r in big)} flagged, at "
+                 f"most {max((r['max_apps'] or 0 for r in big), default=0)} applications | "
+                 f"{'yes' if ok else 'NO'} |")
+    t = agg["timing"]
+    agree = sum(v for k, v in t.items() if "|agree|" in k)
+    total = sum(t.values())
+    lines.append(f"| FMVSS 121 timing verdicts agree with the simulator's truth | "
+                 f"{agree}/{total} | {'yes' if agree == total else 'NO'} |")
+    cost = agg["cost"]
+    lines += [
+        f"| >= 10x real time per chamber with EKF and fault logic (no log writing) | "
+        f"{cost['realtime_factor']:.1f}x ({cost['log_s']:.0f} s of log in "
+        f"{cost['cpu_pipeline_diag_s']:.0f} s CPU) | "
+        f"{'yes' if cost['realtime_factor'] >= 10 else 'NO'} |",
+        "",
+        "## Fault-free operation",
+        "",
+        f"{ff['runs']} runs, {ff['hours']:.2f} h: faults raised "
+        f"{ff['alarms'] or 'none'} ({_fmt(ff['per_hour'], '.2f')} per hour).",
+        "",
+        "## Push rod out of adjustment",
+        "",
+        "| stroke at contact [mm] | runs | PUSHROD flagged | max applications | max s | "
+        "RMS error [mm] | max error [mm] | RMS after 1st [mm] | other faults |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in st["rows"]:
+        lines.append(f"| {r['stroke_mm']:.1f} | {r['runs']} | {r['flagged']} | "
+                     f"{_fmt(r['max_apps'], 'd')} | {_fmt(r['max_s'])} | "
+                     f"{r['rms_err_mm']:.2f} | {r['max_abs_err_mm']:.2f} | "
+                     f"{r['rms_err_first_mm']:.2f} | {r['other'] or '-'} |")
+    lines += ["", "## Leaks", "",
+              "| supply | leak [psi/min at 90 psig] | runs | LEAK flagged | max applications | "
+              "max s | mean estimate | RMS error | leak observable | other faults |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for group, label in (("leak", "reservoir"), ("leak_regulated", "regulated")):
+        for r in agg[group]:
+            lines.append(f"| {label} | {r['leak_psi_min']:.1f} | {r['runs']} | {r['flagged']} "
+                         f"| {_fmt(r['max_apps'], 'd')} | {_fmt(r['max_s'])} | "
+                         f"{r['mean_est']:.2f} | {r['rms_err']:.2f} | "
+                         f"{r['observable']}/{r['runs']} | {r['other'] or '-'} |")
+    lines += ["", "## Restricted flow", "",
+              "| flow-area scale | runs | RESTRICTED_FLOW | SLOW_APPLY | SLOW_RELEASE | "
+              "LEAK | max applications | mean estimate | other |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in agg["flow"]:
+        lines.append(f"| {r['flow_scale']:.2f} | {r['runs']} | {r['restricted']} | "
+                     f"{r['slow_apply']} | {r['slow_release']} | {r['leak']} | "
+                     f"{_fmt(r['max_apps'], 'd')} | {r['mean_est']:.2f} | "
+                     f"{r['other'] or '-'} |")
+    lines += ["", "## FMVSS 121 timing verdicts against the truth", "",
+              "| phase | agree | truth verdict | applications |", "|---|---|---|---|"]
+    for k, v in t.items():
+        phase, ok, truth = k.split("|")
+        lines.append(f"| {phase} | {ok} | {truth} | {v} |")
+    lines += ["", "## What the model cannot tell apart", "", meta["notes"], ""]
+    return "\n".join(lines)
+
+
+NOTES = """\
+- A leak with a regulated (bench) supply: the valve makes up what leaks and the chamber
+  pressure stays at the (4.15) balance within a few Pa, so neither the residual nor the EKF
+  sees it (table: regulated rows; `leak_observable` false). Only the reservoir's fall during a
+  held application shows a leak; the diagnostics report the leak as not observable rather
+  than as zero.
+- A small leak against a restriction: with a reservoir supply they are told apart, because a
+  restriction slows the apply transient (the fit's flow scale, and SLOW_APPLY below ~0.55)
+  without any reservoir fall in the hold, and a leak does the opposite (table rows: LEAK never
+  raised on a restriction; RESTRICTED_FLOW never on a leak). With a regulated supply a leak
+  is invisible, so it cannot be confused with anything: it is missed.
+- Stroke against flow scale are separated by the transient fit (docs/estimation.md); with
+  every Table I value perturbed by 5 % the flow scale absorbs most of the perturbation
+  (estimates 0.9-1.1 on healthy valves), which is why RESTRICTED_FLOW is only raised below
+  0.7 (with 2 sigma).
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a small matrix (smoke test)")
+    ap.add_argument("--jobs", type=int, default=max(1, min(2, os.cpu_count() or 1)))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "detection.md"),
+                    help="markdown table to write (default docs/detection.md; with --quick "
+                         "nothing is written unless --out is given)")
+    ap.add_argument("--json", metavar="FILE", help="also save every run's result")
+    args = ap.parse_args(argv)
+    cases = build_cases(args.quick)
+    t0 = time.monotonic()
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            results = list(pool.map(run_case, cases, chunksize=1))
+    else:
+        results = [run_case(c) for c in cases]
+    wall = time.monotonic() - t0
+    agg = aggregate(results)
+    meta = {"date": time.strftime("%Y-%m-%d"), "version": __version__,
+            "machine": f"{platform.machine()} {os.cpu_count()} cores, Python "
+                       f"{platform.python_version()}",
+            "runs": len(results), "log_h": sum(r["duration_s"] for r in results) / 3600,
+            "wall_s": wall, "jobs": args.jobs, "notes": NOTES}
+    text = render(agg, meta)
+    print(text)
+    out_given = "--out" in (argv if argv is not None else sys.argv[1:])
+    if not args.quick or out_given:
+        Path(args.out).write_text(text + "\n")
+        print(f"\nwrote {args.out}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"aggregate": agg, "results": results},
+                                              indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
