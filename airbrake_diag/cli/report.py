@@ -1,0 +1,74 @@
+"""``airbrake-diag report``: a self-contained HTML inspection report of a recorded log.
+
+Reads an MCAP log written by the daemon or by ``replay`` (a log without diagnostics topics,
+such as a simulator log, is replayed through the diagnostics first, in a temporary file) and
+writes one HTML file with the plots inlined: vehicle and config, applications with FMVSS 121
+timing and stroke, the fault timeline, measured against model pressure and the residuals, and
+the CVSA out-of-service projection (``docs/report.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+from airbrake_diag.errors import InputDataError
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``report`` subcommand."""
+    parser = subparsers.add_parser(
+        "report", help="write a self-contained HTML inspection report of a log",
+        description="Write a self-contained HTML inspection report (plots inlined) of an MCAP "
+                    "log written by the daemon or by replay: the vehicle and its config, every "
+                    "brake application with FMVSS 121 timing, peak pressure and push-rod "
+                    "stroke against its limit, the fault timeline, measured against model "
+                    "pressure and residuals per chamber, and the CVSA out-of-service "
+                    "projection. A log without diagnostics topics is replayed through the "
+                    "diagnostics first (the report says so).")
+    parser.add_argument("input", metavar="LOG.mcap", help="recorded log (MCAP; or candump)")
+    parser.add_argument("--out", metavar="REPORT.html", required=True,
+                        help="HTML file to write")
+    parser.add_argument("--config", metavar="VEHICLE.toml",
+                        help="vehicle config (default: the one stored in the MCAP log; a "
+                             "candump log needs it or gets the bench default)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``report``; returns the exit status."""
+    out = Path(args.out)
+    if out.exists() and out.resolve() == Path(args.input).resolve():
+        raise InputDataError(f"{args.out}: the report would overwrite the log")
+    if not out.parent.is_dir():
+        raise InputDataError(f"{args.out}: no such directory {out.parent}")
+    from airbrake_diag.report.html import render_html
+    from airbrake_diag.report.load import load_report
+
+    vehicle = None
+    if args.config:
+        from airbrake_diag.vehicle import load_vehicle
+
+        vehicle = load_vehicle(args.config)
+    report = load_report(args.input, vehicle)
+    text = render_html(report)
+    # written next to the target and renamed: a reader never sees half a report
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; a report is for sharing
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    if report.diagnostics_note:
+        print(f"report: {report.diagnostics_note}")
+    print(f"report: {len(report.applications)} application(s), {len(report.fault_spans)} "
+          f"fault(s); CVSA {report.cvsa.text()}")
+    print(f"report: wrote {out} ({len(text.encode()) / 1024:.0f} KiB)")
+    return 0

@@ -1,0 +1,322 @@
+"""What an inspection report says, computed from a log's messages. Pure: no file, no clock.
+
+:func:`build_report` takes the messages of a log written by the daemon or by ``replay``
+(:class:`~airbrake_diag.io.mcap_log.LogMessage`: the ``/chamber/<id>`` lockstep estimates,
+``/diag/applications``, ``/diag/faults``; other topics only set the log's start), its metadata
+and the vehicle it was recorded with, and returns an :class:`InspectionReport`: the vehicle
+and its chambers, the applications with FMVSS 121 timing and stroke evidence, the fault
+timeline, the measured-against-model traces and the CVSA out-of-service projection.
+
+Times in the report [s] are from the log's first message; pressures kPa gauge (psig
+alongside where shown); strokes [mm].
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from airbrake_diag.diagnostics.applications import TimingCriteria
+from airbrake_diag.errors import LogFormatError
+from airbrake_diag.io.diag_log import TOPIC_APPLICATIONS, TOPIC_FAULTS
+from airbrake_diag.io.mcap_log import LogMessage
+from airbrake_diag.report.cvsa import (
+    DEFAULT_CVSA,
+    BrakeStroke,
+    CvsaCriteria,
+    CvsaVerdict,
+    cvsa_verdict,
+)
+from airbrake_diag.units import KPA_PA, PSI_PA
+from airbrake_diag.vehicle import VehicleConfig
+
+#: kPa per psi.
+KPA_PER_PSI = PSI_PA / KPA_PA
+#: Prefix of the per-chamber lockstep topic (``/chamber/<id>``).
+CHAMBER_PREFIX = "/chamber/"
+_NS_PER_S = 1e9
+#: FMVSS 121 limits as built in (``configs/fmvss121.toml`` holds the same).
+DEFAULT_TIMING = TimingCriteria()
+
+
+@dataclass(frozen=True)
+class ChamberInfo:
+    """One configured chamber: J1939 source address, circuit, type, stroke kind and its
+    readjustment limit [mm]."""
+
+    id: str
+    source_address: int
+    circuit: str
+    type: str
+    long_stroke: bool
+    stroke_limit_mm: float
+
+
+@dataclass(frozen=True)
+class ApplicationRow:
+    """One application: times [s] from the log start, peak [kPa gauge], FMVSS 121 apply and
+    release times [s] with verdicts (``pass``, ``fail``, ``n/a``), the stroke estimate after
+    it with its 1-sigma and the chamber's limit [mm], and this application's own transient
+    fit of the stroke [mm] (None: no fit)."""
+
+    chamber_id: str
+    start_s: float
+    end_s: float
+    peak_kpa: float
+    apply_time_s: float | None
+    apply_verdict: str
+    release_time_s: float | None
+    release_verdict: str
+    complete: bool
+    stroke_mm: float | None
+    stroke_sigma_mm: float | None
+    stroke_limit_mm: float | None
+    fit_stroke_mm: float | None
+
+    @property
+    def peak_psig(self) -> float:
+        return self.peak_kpa / KPA_PER_PSI
+
+    @property
+    def past_limit_mm(self) -> float | None:
+        """Stroke minus limit [mm] (negative: within it), None without both."""
+        if self.stroke_mm is None or self.stroke_limit_mm is None:
+            return None
+        return self.stroke_mm - self.stroke_limit_mm
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """A fault edge at ``t_s`` [s from the log start]."""
+
+    t_s: float
+    code: str
+    chamber_id: str | None
+    raised: bool
+    severity: str
+    spn: int
+    fmi: int
+    description: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class FaultSpan:
+    """A fault from its raised edge to its cleared edge [s from the log start];
+    ``cleared_s`` None: still active at the end of the log."""
+
+    code: str
+    chamber_id: str | None
+    severity: str
+    spn: int
+    fmi: int
+    description: str
+    detail: str
+    raised_s: float
+    cleared_s: float | None
+
+
+@dataclass(frozen=True)
+class ChamberTrace:
+    """A chamber's lockstep estimates: time [s from the log start], measured and model
+    pressure and their residual [kPa gauge] (NaN where the log has null)."""
+
+    chamber_id: str
+    t_s: np.ndarray
+    measured_kpa: np.ndarray
+    predicted_kpa: np.ndarray
+    residual_kpa: np.ndarray
+
+    @property
+    def residual_rms_kpa(self) -> float:
+        r = self.residual_kpa[np.isfinite(self.residual_kpa)]
+        return float(np.sqrt(np.mean(r * r))) if r.size else math.nan
+
+    @property
+    def residual_max_abs_kpa(self) -> float:
+        r = self.residual_kpa[np.isfinite(self.residual_kpa)]
+        return float(np.max(np.abs(r))) if r.size else math.nan
+
+
+@dataclass(frozen=True)
+class InspectionReport:
+    """Everything the HTML report shows (see the module docstring)."""
+
+    source: str
+    vehicle_name: str
+    chambers: tuple[ChamberInfo, ...]
+    log_info: Mapping[str, str]
+    software_version: str
+    t0_ns: int
+    duration_s: float
+    applications: tuple[ApplicationRow, ...]
+    fault_events: tuple[FaultEvent, ...]
+    fault_spans: tuple[FaultSpan, ...]
+    traces: tuple[ChamberTrace, ...]
+    cvsa: CvsaVerdict
+    timing: TimingCriteria
+    #: None: the log's own diagnostics topics; else why and with which version they were
+    #: computed for this report.
+    diagnostics_note: str | None = None
+    notes: tuple[str, ...] = field(default=())
+
+    def trace(self, chamber_id: str) -> ChamberTrace | None:
+        return next((t for t in self.traces if t.chamber_id == chamber_id), None)
+
+
+def _json(m: LogMessage) -> dict:
+    try:
+        value = json.loads(m.data)
+    except ValueError as exc:
+        raise LogFormatError(f"{m.topic}: message {m.sequence} is not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise LogFormatError(f"{m.topic}: message {m.sequence} is not a JSON object")
+    return value
+
+
+def _f(value) -> float | None:
+    """A finite float or None."""
+    if value is None or isinstance(value, bool):
+        return None
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _nan(value) -> float:
+    x = _f(value)
+    return math.nan if x is None else x
+
+
+def _need(d: dict, key: str, m: LogMessage):
+    if key not in d:
+        raise LogFormatError(f"{m.topic}: message {m.sequence} has no {key!r}")
+    return d[key]
+
+
+def build_report(messages: Iterable[LogMessage], *, vehicle: VehicleConfig,
+                 metadata: Mapping[str, Mapping[str, str]], source: str,
+                 timing: TimingCriteria = DEFAULT_TIMING,
+                 cvsa: CvsaCriteria = DEFAULT_CVSA,
+                 diagnostics_note: str | None = None) -> InspectionReport:
+    """The report of one log.
+
+    Parameters
+    ----------
+    messages : the log's messages in file order (at least its ``/chamber/<id>``,
+        ``/diag/applications`` and ``/diag/faults`` ones).
+    vehicle : the vehicle the log was recorded with (its chambers are the service brakes of
+        the CVSA rule).
+    metadata : the log's metadata records by name (``airbrake-diag``: software version,
+        source, ...).
+    source : what to call the log (its path).
+    timing : the FMVSS 121 limits shown beside the verdicts.
+    diagnostics_note : set when the diagnostics were computed for this report rather than
+        read from the log.
+
+    Raises
+    ------
+    LogFormatError
+        A message that is not a JSON object or lacks a field the report needs; a log with
+        no message at all.
+    """
+    t0: int | None = None
+    t_last: int | None = None
+    apps_raw: list[tuple[int, dict, LogMessage]] = []
+    edges_raw: list[tuple[int, dict, LogMessage]] = []
+    series: dict[str, list[tuple[int, float, float, float]]] = {}
+    for m in messages:
+        t = m.log_time_ns
+        if t0 is None or t < t0:
+            t0 = t
+        if t_last is None or t > t_last:
+            t_last = t
+        topic = m.topic
+        if topic.startswith(CHAMBER_PREFIX):
+            d = _json(m)
+            series.setdefault(topic[len(CHAMBER_PREFIX):], []).append(
+                (int(_need(d, "t_ns", m)), _nan(d.get("measured_kpa")),
+                 _nan(d.get("predicted_kpa")), _nan(d.get("residual_kpa"))))
+        elif topic == TOPIC_APPLICATIONS:
+            apps_raw.append((t, _json(m), m))
+        elif topic == TOPIC_FAULTS:
+            edges_raw.append((t, _json(m), m))
+    if t0 is None:
+        raise LogFormatError(f"{source}: the log has no messages to report on")
+
+    def rel(t_ns: int) -> float:
+        return (t_ns - t0) / _NS_PER_S
+
+    limits = {c.id: c.stroke_limit_mm for c in vehicle.chambers}
+    applications = []
+    for _t, d, m in apps_raw:
+        cid = str(_need(d, "chamber", m))
+        applications.append(ApplicationRow(
+            chamber_id=cid, start_s=rel(int(_need(d, "start_t_ns", m))),
+            end_s=rel(int(_need(d, "end_t_ns", m))), peak_kpa=_nan(_need(d, "peak_kpa", m)),
+            apply_time_s=_f(d.get("apply_time_s")),
+            apply_verdict=str(d.get("apply_verdict", "n/a")),
+            release_time_s=_f(d.get("release_time_s")),
+            release_verdict=str(d.get("release_verdict", "n/a")),
+            complete=bool(d.get("complete", False)), stroke_mm=_f(d.get("stroke_mm")),
+            stroke_sigma_mm=_f(d.get("stroke_sigma_mm")),
+            stroke_limit_mm=_f(d.get("stroke_limit_mm")) or limits.get(cid),
+            fit_stroke_mm=_f(d.get("fit_stroke_mm"))))
+
+    events, spans, open_spans = [], [], {}
+    for t, d, m in edges_raw:
+        raised = str(_need(d, "edge", m)) == "raised"
+        chamber = d.get("chamber")
+        ev = FaultEvent(rel(int(d.get("t_ns", t))), str(_need(d, "code", m)),
+                        None if chamber is None else str(chamber), raised,
+                        str(d.get("severity", "")), int(d.get("spn", 0)), int(d.get("fmi", 0)),
+                        str(d.get("description", "")), str(d.get("detail", "")))
+        events.append(ev)
+        key = (ev.code, ev.chamber_id)
+        if raised:
+            open_spans[key] = len(spans)
+            spans.append(FaultSpan(ev.code, ev.chamber_id, ev.severity, ev.spn, ev.fmi,
+                                   ev.description, ev.detail, ev.t_s, None))
+        elif key in open_spans:
+            i = open_spans.pop(key)
+            s = spans[i]
+            spans[i] = FaultSpan(s.code, s.chamber_id, s.severity, s.spn, s.fmi,
+                                 s.description, s.detail, s.raised_s, ev.t_s)
+
+    traces = []
+    for cid, rows in series.items():
+        a = np.asarray(rows, dtype=np.float64)
+        traces.append(ChamberTrace(cid, (a[:, 0] - t0) / _NS_PER_S, a[:, 1], a[:, 2], a[:, 3]))
+    order = {c.id: i for i, c in enumerate(vehicle.chambers)}
+    traces.sort(key=lambda tr: (order.get(tr.chamber_id, len(order)), tr.chamber_id))
+
+    # the CVSA rule over every configured chamber: its estimate after its latest application
+    latest: dict[str, ApplicationRow] = {}
+    for row in applications:
+        if row.stroke_mm is not None:
+            latest[row.chamber_id] = row
+    brakes = [BrakeStroke(c.id, c.stroke_limit_mm,
+                          latest[c.id].stroke_mm if c.id in latest else None,
+                          latest[c.id].stroke_sigma_mm if c.id in latest else None)
+              for c in vehicle.chambers]
+    notes = []
+    unknown = sorted({r.chamber_id for r in applications} - set(limits))
+    if unknown:
+        notes.append(f"applications of chambers not in the vehicle config: {', '.join(unknown)}")
+
+    info = {str(k): str(v) for k, v in metadata.get("airbrake-diag", {}).items()}
+    return InspectionReport(
+        source=source, vehicle_name=vehicle.name or info.get("vehicle_name", ""),
+        chambers=tuple(ChamberInfo(c.id, c.source_address, c.circuit, c.type, c.long_stroke,
+                                   c.stroke_limit_mm) for c in vehicle.chambers),
+        log_info=info, software_version=info.get("software_version", "unknown"),
+        t0_ns=t0, duration_s=rel(t_last), applications=tuple(applications),
+        fault_events=tuple(events), fault_spans=tuple(spans), traces=tuple(traces),
+        cvsa=cvsa_verdict(brakes, cvsa), timing=timing, diagnostics_note=diagnostics_note,
+        notes=tuple(notes))
