@@ -25,8 +25,8 @@ from pathlib import Path, PurePosixPath
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.errors import ConfigError, LogFormatError
 from airbrake_diag.io import mcap_log
-from airbrake_diag.io.diag_log import DiagLogWriter
 from airbrake_diag.io.candump import CandumpLineError, CandumpReader, CandumpStats, parse_line
+from airbrake_diag.io.diag_log import DiagLogWriter
 from airbrake_diag.io.mcap_log import McapLog
 from airbrake_diag.pipeline import Pipeline
 from airbrake_diag.records import HealthSnapshot, RawFrame

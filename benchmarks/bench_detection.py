@@ -88,7 +88,7 @@ def build_cases(quick: bool) -> list[Case]:
     seed = 100
     # fault-free: 5 supplies x 30 seeds of a 5-application inspection sequence (~23 s each)
     # plus periodic and partial applications: > 1 h in all
-    for k in range(30):
+    for _ in range(30):
         for s in SUPPLIES_PSIG:
             seed += 1
             cases.append(Case("fault_free", "snap_cycles", s, seed))
@@ -99,7 +99,7 @@ def build_cases(quick: bool) -> list[Case]:
         cases.append(Case("fault_free", "partial", 90.0 + 10 * (k % 2), seed, reservoir=False))
     for stroke in (25.4, 32.0, 38.0, 44.5, 47.6, 50.8, 57.2, 63.5):
         for s in SUPPLIES_PSIG:
-            for rep in range(2):
+            for _rep in range(2):
                 seed += 1
                 cases.append(Case("stroke", "snap_cycles", s, seed, stroke_mm=stroke))
     for leak in (1.0, 2.0, 4.0, 6.0, 10.0, 20.0):

@@ -17,7 +17,7 @@ from airbrake_diag.sim.scenarios import build_scenario
 
 
 def run_filter(params, spec=None, scenario="periodic_70", noise_kpa=0.3, seed=0,
-               config=EstimatorConfig()):
+               config=None):
     inputs = build_scenario(scenario, params)
     plant = apply_to_params(params, spec) if spec else params
     model = BrakeModel(plant, supply_pa=inputs.supply_pa[0])
@@ -25,7 +25,7 @@ def run_filter(params, spec=None, scenario="periodic_70", noise_kpa=0.3, seed=0,
     p_atm = params.flow.p_atm_pa
     rng = np.random.default_rng(seed)
     measured = np.round((r.chamber_pa - p_atm) / 1e3 + rng.normal(0, noise_kpa, len(r.t_s)), 1)
-    est = ChamberEstimator("c", params, config, inputs.t_s[0], p_atm)
+    est = ChamberEstimator("c", params, config or EstimatorConfig(), inputs.t_s[0], p_atm)
     est.set_inputs_at(inputs.t_s[0], inputs.pedal_force_n[0], inputs.plunger_m[0],
                       inputs.supply_pa[0])
     out = []

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from airbrake_diag.errors import AirbrakeDiagError
 from airbrake_diag.model.brake import BrakeModel, SeriesResult
 from airbrake_diag.model.params import ModelParams, load_params
 from airbrake_diag.sim.scenarios import InputSeries
-from airbrake_diag.errors import AirbrakeDiagError
 from airbrake_diag.units import KPA_PA, PSI_PA
 
 #: FMVSS 121 S5.3.3: each chamber reaches 60 psi within 0.45 s of the first movement of the

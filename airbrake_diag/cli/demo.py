@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
                 if not rec.get("resynced"):
                     per_window[name].append(rec["residual_kpa"])
     print("\nthe fault-free thesis model against each log (residual = measured - model):")
-    for (name, text), (_, _, _) in zip(DEMO_LOGS, windows, strict=False):
+    for (name, _text), (_, _, _) in zip(DEMO_LOGS, windows, strict=False):
         res = per_window.get(name, [])
         if not res:
             print(f"  {name}: no estimates")
