@@ -15,13 +15,18 @@ samples a decimation check, a ``deque.append`` and, when the stream thread is no
 awake, one ``call_soon_threadsafe``. A stalled client costs the publisher nothing: its TCP
 window fills, its sender task waits on ``drain``, its queue fills, and the fan-out skips it.
 
+The same port answers plain HTTP ``GET /`` (and ``/inspector``) with the live inspector page
+(:mod:`airbrake_diag.stream.inspector`: static HTML and script, no external resource), which
+opens the WebSocket back to ``/stream``; ``inspector=False`` turns it off (404).
+
 Security: the server binds 127.0.0.1 unless told otherwise, and any other address needs a
 token (:class:`~airbrake_diag.errors.ConfigError` without one). With a token, a client must
 send it as ``Authorization: Bearer TOKEN`` (or ``?token=TOKEN`` for a browser, which cannot
-set headers on a WebSocket); no token is refused with HTTP 401, a wrong one with 403. The
-comparison is constant-time. Client messages longer than ``max_client_message_bytes`` are
-refused by websockets (close 1009), malformed ones by :func:`parse_client_message` (1003 or
-1008); both are counted.
+set headers on a WebSocket); no token is refused with HTTP 401, a wrong one with 403 (the
+page too: open it as ``http://HOST:PORT/?token=TOKEN``, and it passes the token on to the
+WebSocket). The comparison is constant-time. Client messages longer than
+``max_client_message_bytes`` are refused by websockets (close 1009), malformed ones by
+:func:`parse_client_message` (1003 or 1008); both are counted.
 
 What the hub survives: a record it cannot encode (counted, warned about at a bounded rate),
 clients that vanish, stall or misbehave. What it does not: failing to bind at :meth:`start`
@@ -39,7 +44,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from http import HTTPStatus
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
 from websockets.asyncio.server import ServerConnection, serve
@@ -47,11 +52,12 @@ from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 
 from airbrake_diag import __version__
-from airbrake_diag.diagnostics.applications import Application
+from airbrake_diag.diagnostics.applications import Application, TimingCriteria
 from airbrake_diag.diagnostics.estimator import Estimate
 from airbrake_diag.diagnostics.faults import FaultEdge
 from airbrake_diag.errors import ConfigError
 from airbrake_diag.records import ChamberEstimate
+from airbrake_diag.stream.inspector import PAGE_PATHS, inspector_config, inspector_page
 from airbrake_diag.stream.messages import (
     DEFAULT_SAMPLE_RATE_HZ,
     KINDS,
@@ -69,6 +75,9 @@ from airbrake_diag.stream.messages import (
     parse_client_message,
     sample_message,
 )
+
+if TYPE_CHECKING:
+    from airbrake_diag.vehicle import VehicleConfig
 
 #: Default TCP port of the stream.
 DEFAULT_PORT = 8765
@@ -136,6 +145,11 @@ class StreamHub:
     ping_interval_s : WebSocket keepalive ping period [s] (a dead peer is closed after two).
     warn : where warnings go (one line each, at most one per kind per
         :data:`WARNING_PERIOD_S`); default stderr.
+    vehicle : the vehicle config; the inspector page shows its name, chambers, types and
+        stroke limits, and ``chambers`` defaults to its chamber ids.
+    inspector : serve the inspector page at ``GET /`` (and ``/inspector``).
+    timing : the FMVSS 121 limits the page shows (default: the built-in 0.45 s / 0.55 s;
+        the daemon passes its diagnostics config's ``criteria``).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
@@ -147,7 +161,9 @@ class StreamHub:
                  max_client_message_bytes: int = MAX_CLIENT_MESSAGE_BYTES,
                  stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S,
                  ping_interval_s: float | None = 20.0,
-                 warn: Callable[[str], None] | None = None) -> None:
+                 warn: Callable[[str], None] | None = None,
+                 vehicle: VehicleConfig | None = None, inspector: bool = True,
+                 timing: TimingCriteria | None = None) -> None:
         if token is not None and (not isinstance(token, str) or len(token) < MIN_TOKEN_CHARS):
             raise ConfigError(f"stream token must be at least {MIN_TOKEN_CHARS} characters "
                               "(e.g. python -c 'import secrets; print(secrets.token_urlsafe())')")
@@ -170,7 +186,14 @@ class StreamHub:
         self.host = host
         self.port = port
         self._token = token
+        if not chambers and vehicle is not None:
+            chambers = [c.id for c in vehicle.chambers]
         self.chambers = tuple(str(c) for c in chambers)
+        #: The inspector page (UTF-8), None when not served.
+        self._page: bytes | None = None
+        if inspector:
+            self._page = inspector_page(inspector_config(
+                vehicle, self.chambers, timing=timing or TimingCriteria())).encode("utf-8")
         self.sample_rate_hz = float(sample_rate_hz)
         self.client_queue = client_queue
         self.max_clients = max_clients
@@ -199,7 +222,7 @@ class StreamHub:
             "connections": 0, "sent": 0, "client_drops": 0, "clients_dropped_slow": 0,
             "refused_unauthorized": 0, "refused_forbidden": 0, "refused_not_found": 0,
             "refused_busy": 0, "refused_malformed": 0, "refused_oversized": 0,
-            "encode_errors": 0,
+            "encode_errors": 0, "pages_served": 0,
         }
         self._last_warning: dict[str, float] = {}
         self._thread: threading.Thread | None = None
@@ -519,15 +542,39 @@ class StreamHub:
             if not hmac.compare_digest(supplied.encode(), self._token.encode()):
                 self._counters["refused_forbidden"] += 1
                 return connection.respond(HTTPStatus.FORBIDDEN, "wrong token\n")
+        if (self._page is not None and url.path in PAGE_PATHS
+                and request.headers.get("Upgrade", "").lower() != "websocket"):
+            self._counters["pages_served"] += 1
+            return self._page_response(connection)
         if url.path != STREAM_PATH:
             self._counters["refused_not_found"] += 1
-            return connection.respond(HTTPStatus.NOT_FOUND,
-                                      f"the alert stream is at {STREAM_PATH}\n")
+            return connection.respond(
+                HTTPStatus.NOT_FOUND, f"the alert stream is at {STREAM_PATH}"
+                + (", the inspector page at /" if self._page is not None else "") + "\n")
         if len(self._clients) >= self.max_clients:
             self._counters["refused_busy"] += 1
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE,
                                       f"{self.max_clients} clients already connected\n")
         return None
+
+
+    def _page_response(self, connection: ServerConnection) -> Any:
+        response = connection.respond(HTTPStatus.OK, "")
+        response.body = self._page
+        headers = response.headers
+        for name in ("Content-Length", "Content-Type"):
+            del headers[name]
+        headers["Content-Length"] = str(len(self._page))
+        headers["Content-Type"] = "text/html; charset=utf-8"
+        headers["Cache-Control"] = "no-store"
+        # the token may be in the URL: never send it on as a Referer
+        headers["Referrer-Policy"] = "no-referrer"
+        headers["X-Content-Type-Options"] = "nosniff"
+        headers["Content-Security-Policy"] = (
+            "default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
+            "img-src 'self' data:; connect-src 'self'; base-uri 'none'; "
+            "form-action 'none'; frame-ancestors 'none'")
+        return response
 
 
 def _supplied_token(authorization: str | None, query: str) -> str | None:

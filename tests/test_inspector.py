@@ -1,0 +1,304 @@
+"""The live inspector page end to end in real headless Chromium (Debian ``chromium``).
+
+A :class:`StreamHub` on loopback (with a token: the page must pass the ``?token=`` of its own
+URL on to the WebSocket) is fed by a replay of ``replay_logs/pushrod_50mm.mcap``: the
+pipeline's records and the diagnostics' records of every frame, paced at a few times real
+time, as the daemon would publish them. Chromium loads ``http://127.0.0.1:PORT/?token=...``
+and is driven over the DevTools protocol (``--remote-debugging-pipe``) until the page shows
+what the log contains: the PUSHROD_OUT_OF_ADJUSTMENT fault, the three applications with their
+FMVSS 121 timing, the stroke against its limit and the CVSA projection, which must equal the
+Python rule's verdict (``airbrake_diag/report/cvsa.py``) for the same applications.
+
+``AIRBRAKE_INSPECTOR_PNG=docs/inspector.png`` also saves the screenshot there (how the
+committed one was made). Without Chromium the test is skipped, except under CI (``CI`` set),
+where it fails: ``.ci/run`` installs it.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import secrets
+import select
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from airbrake_diag.diagnostics.engine import Diagnostics
+from airbrake_diag.pipeline import Pipeline
+from airbrake_diag.replay import open_frames, vehicle_from_metadata
+from airbrake_diag.report.cvsa import BrakeStroke, cvsa_verdict
+from airbrake_diag.stream import StreamHub
+
+ROOT = Path(__file__).resolve().parents[1]
+LOG = ROOT / "replay_logs" / "pushrod_50mm.mcap"
+#: Frame time played per second of wall time.
+SPEED = 4.0
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def chromium_binary() -> str:
+    path = shutil.which("chromium") or shutil.which("chromium-browser")
+    if path is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium is not installed (.ci/run installs Debian's chromium)")
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    return path
+
+
+class DevTools:
+    """A headless Chromium driven over ``--remote-debugging-pipe`` (CDP messages are JSON
+    separated by NUL bytes on fds 3 (to the browser) and 4 (from it))."""
+
+    def __init__(self, width: int = 1280, height: int = 900) -> None:
+        self._profile = tempfile.TemporaryDirectory(prefix="airbrake-chromium-")
+        to_r, self._to_w = os.pipe()
+        self._from_r, from_w = os.pipe()
+        args = [chromium_binary(), "--headless", "--no-sandbox", "--disable-gpu",
+                "--disable-background-networking", "--disable-extensions", "--no-first-run",
+                "--disable-dev-shm-usage", "--hide-scrollbars", "--mute-audio",
+                f"--window-size={width},{height}", f"--user-data-dir={self._profile.name}",
+                "--remote-debugging-pipe", "about:blank"]
+        # the browser expects the pipe on fds 3 and 4 exactly (bash: dash takes one-digit fds only)
+        self.proc = subprocess.Popen(
+            ["bash", "-c", f'exec "$0" "$@" 3<&{to_r} 4>&{from_w}', *args],
+            pass_fds=(to_r, from_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE)
+        os.close(to_r)
+        os.close(from_w)
+        self._buf = b""
+        self._id = 0
+        self.session: str | None = None
+        self.console: list[str] = []
+        self._width, self._height = width, height
+
+    def send(self, method: str, params: dict | None = None, *, session: bool = True,
+             timeout_s: float = 20.0) -> dict:
+        self._id += 1
+        msg = {"id": self._id, "method": method, "params": params or {}}
+        if session and self.session:
+            msg["sessionId"] = self.session
+        os.write(self._to_w, json.dumps(msg).encode() + b"\0")
+        deadline = time.monotonic() + timeout_s
+        while True:
+            reply = self._read(deadline)
+            if reply.get("id") == self._id:
+                if "error" in reply:
+                    raise AssertionError(f"{method}: {reply['error']}")
+                return reply.get("result", {})
+            if reply.get("method") == "Runtime.consoleAPICalled":
+                self.console.append(" ".join(str(a.get("value", a.get("description", "")))
+                                             for a in reply["params"]["args"]))
+            elif reply.get("method") == "Runtime.exceptionThrown":
+                self.console.append("exception: " + json.dumps(
+                    reply["params"]["exceptionDetails"])[:500])
+
+    def _read(self, deadline: float) -> dict:
+        while b"\0" not in self._buf:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError("no answer from Chromium over the DevTools pipe")
+            ready, _, _ = select.select([self._from_r], [], [], left)
+            if ready:
+                chunk = os.read(self._from_r, 1 << 20)
+                if not chunk:
+                    err = self.proc.stderr.read().decode(errors="replace")[-2000:]
+                    raise AssertionError(f"Chromium closed the DevTools pipe: {err}")
+                self._buf += chunk
+        raw, self._buf = self._buf.split(b"\0", 1)
+        return json.loads(raw)
+
+    def open(self, url: str) -> None:
+        target = self.send("Target.createTarget", {"url": "about:blank"}, session=False)
+        self.session = self.send("Target.attachToTarget",
+                                 {"targetId": target["targetId"], "flatten": True},
+                                 session=False)["sessionId"]
+        self.send("Runtime.enable")
+        self.send("Page.enable")
+        self.send("Emulation.setDeviceMetricsOverride",
+                  {"width": self._width, "height": self._height, "deviceScaleFactor": 1,
+                   "mobile": False})
+        self.send("Page.navigate", {"url": url})
+
+    def evaluate(self, expression: str):
+        result = self.send("Runtime.evaluate", {"expression": expression,
+                                                "returnByValue": True})
+        if "exceptionDetails" in result:
+            raise AssertionError(f"{expression}: {result['exceptionDetails']}")
+        return result["result"].get("value")
+
+    def wait_for(self, expression: str, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        # false, not an error, while the page is still loading
+        guarded = (f"(() => {{ try {{ return !!({expression}); }} "
+                   f"catch (e) {{ return false; }} }})()")
+        while not self.evaluate(guarded):
+            if time.monotonic() > deadline:
+                body = self.evaluate("document.body ? document.body.innerText : ''")
+                raise AssertionError(f"the page never showed {what}; console: "
+                                     f"{self.console[-5:]}; page text: {body[:1500]}")
+            time.sleep(0.1)
+
+    def screenshot(self) -> bytes:
+        return base64.b64decode(self.send("Page.captureScreenshot", {"format": "png"})["data"])
+
+    def close(self) -> None:
+        try:
+            self.send("Browser.close", session=False, timeout_s=5.0)
+        except (AssertionError, OSError):
+            pass
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+        for fd in (self._to_w, self._from_r):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        if self.proc.stderr:
+            self.proc.stderr.close()
+        self._profile.cleanup()
+
+
+class Feeder(threading.Thread):
+    """Pipeline + Diagnostics over the log's frames, every record published to the hub (as
+    the daemon's pipeline thread does), paced at ``speed`` x real time by the frame clock.
+    Starts publishing once a client is connected."""
+
+    def __init__(self, hub: StreamHub, vehicle, frames, speed: float) -> None:
+        super().__init__(name="feeder", daemon=True)
+        self.hub, self.vehicle, self.frames, self.speed = hub, vehicle, frames, speed
+        self.diagnostics = Diagnostics(vehicle)
+        self.error: BaseException | None = None
+        self.done = threading.Event()
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        try:
+            while self.hub.stats()["clients"] == 0:
+                if self.stop.wait(0.02):
+                    return
+            pipeline, diag, hub = Pipeline(self.vehicle), self.diagnostics, self.hub
+            t0 = wall0 = None
+            last = None
+            for i, frame in enumerate(self.frames):
+                if t0 is None:
+                    t0, wall0 = frame.t_ns, time.monotonic()
+                if i % 50 == 0:
+                    ahead = (frame.t_ns - t0) * 1e-9 / self.speed - (time.monotonic() - wall0)
+                    if ahead > 0 and self.stop.wait(ahead):
+                        return
+                records = pipeline.step(frame)
+                if records:
+                    hub.publish_many(records)
+                    extra = diag.consume(records)
+                    if extra:
+                        hub.publish_many(extra)
+                last = frame.t_ns
+            if last is not None:
+                hub.publish_many(diag.finish(last))
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            self.error = exc
+        finally:
+            self.done.set()
+
+
+def test_inspector_page_shows_the_fault_of_a_replayed_log(tmp_path):
+    chromium_binary()
+    source = open_frames(LOG)
+    vehicle, _ = vehicle_from_metadata(source.metadata, str(LOG))
+    token = secrets.token_urlsafe(16)
+    hub = StreamHub("127.0.0.1", 0, token=token, vehicle=vehicle)
+    hub.start()
+    feeder = Feeder(hub, vehicle, list(source.frames), SPEED)
+    feeder.start()
+    browser = DevTools()
+    try:
+        page = f"http://127.0.0.1:{hub.port}/?token={token}"
+        browser.open(page)
+        browser.wait_for("document.getElementById('status').textContent === 'live'", 20,
+                         "a live connection (the token passed on to the WebSocket)")
+        assert feeder.done.wait(40), "the replay did not finish"
+        assert feeder.error is None, repr(feeder.error)
+        browser.wait_for(
+            "document.querySelectorAll('#applications tr.application').length === 3 && "
+            "document.getElementById('active-faults').textContent"
+            ".includes('PUSHROD_OUT_OF_ADJUSTMENT')", 15, "the fault and three applications")
+        browser.evaluate("window.scrollTo(0, 0)")
+        time.sleep(0.5)  # one more redraw (every 200 ms) after the last message
+        shown = browser.evaluate("""(() => {
+            const rows = Array.from(document.querySelectorAll('#applications tr.application'));
+            const fault = document.querySelector('#active-faults tr.fault');
+            return {
+              fault: fault ? Array.from(fault.cells).map(c => c.textContent) : null,
+              apps: rows.map(r => Array.from(r.cells).map(c => c.textContent)),
+              verdict: document.getElementById('cvsa-verdict').textContent,
+              verdictClass: document.getElementById('cvsa-verdict').className,
+              stroke: document.querySelector('#chamber-front_left .stroke').textContent,
+              cvsa: Array.from(document.querySelectorAll('#cvsa tr'))
+                         .map(r => Array.from(r.cells).map(c => c.textContent)),
+              plotted: (() => {  // some non-white pixels on the pressure canvas
+                const c = document.querySelector('#chamber-front_left canvas');
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                let n = 0;
+                for (let i = 0; i < d.length; i += 4)
+                  if (d[i + 3] > 0 && (d[i] < 200 || d[i + 2] < 200)) n++;
+                return n;
+              })(),
+              received: document.getElementById('counters').textContent,
+            };
+        })()""")
+        png = browser.screenshot()
+    finally:
+        feeder.stop.set()
+        browser.close()
+        hub.stop()
+
+    # the fault the log contains, with its evidence
+    assert shown["fault"][0] == "PUSHROD_OUT_OF_ADJUSTMENT"
+    assert shown["fault"][1] == "front_left" and shown["fault"][2] == "red"
+    assert "limit 44.5 mm" in shown["fault"][4]
+    # three applications, each timed against FMVSS 121 and passing (the log's snap cycles)
+    reports = feeder.diagnostics.applications
+    assert len(reports) == 3
+    for row, rep in zip(reversed(shown["apps"]), reports, strict=True):
+        chamber, end_s, peak, apply_cell, release_cell, stroke = row
+        assert chamber == "front_left"
+        assert apply_cell == f"{rep.application.apply_time_s:.3f} pass"
+        assert release_cell == f"{rep.application.release_time_s:.3f} pass"
+        assert f"{rep.application.peak_kpa:.0f} kPa" in peak
+        assert stroke.startswith(f"{rep.stroke_mm:.1f} \u00b1 {rep.stroke_sigma_mm:.1f} / 44.5")
+    # the stroke against its limit and the CVSA projection: the Python rule's verdict
+    last = reports[-1]
+    expected = cvsa_verdict([BrakeStroke("front_left", 44.5, last.stroke_mm,
+                                         last.stroke_sigma_mm)])
+    assert shown["verdict"] == "CVSA: " + expected.text()
+    assert expected.out_of_service and shown["verdictClass"] == "oos"
+    assert "past limit < 1/4 in" in shown["stroke"] and "44.5 mm" in shown["stroke"]
+    assert shown["cvsa"][0][4].startswith("past limit < 1/4 in") and shown["cvsa"][0][5] == "0.5"
+    assert shown["plotted"] > 500, "nothing drawn on the pressure plot"
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    out = os.environ.get("AIRBRAKE_INSPECTOR_PNG")
+    if out:
+        Path(out).write_bytes(png)
+
+
+def test_inspector_page_without_the_token_is_refused():
+    hub = StreamHub("127.0.0.1", 0, token=secrets.token_urlsafe(16))
+    hub.start()
+    try:
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(f"http://127.0.0.1:{hub.port}/", timeout=5)
+        assert err.value.code == 401
+    finally:
+        hub.stop()
