@@ -369,6 +369,21 @@ def test_a_faulty_plant_across_a_clock_jump_still_raises_once(bench):
     assert codes(diag) == [("PUSHROD_OUT_OF_ADJUSTMENT", "front_left", True)]
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG: a chamber that is stale when the frame clock jumps back stays stale for ever: "
+    "after the restart the pipeline emits no 'fresh' event (it forgot the source), and "
+    "Diagnostics._on_event('time_jump_back') does not reset _ChamberDiag.stale, so "
+    "SENSOR_STALE is never cleared although the chamber sends again"))
+def test_a_stale_chamber_clears_after_the_log_restarts_with_its_frames(bench):
+    inputs = build_scenario("apply_exhaust_90", bench.model)
+    gap = simulate(bench, inputs, sensor=SensorSpec(noise_std=0.3, gap_s=(1.0, 3.5))).frames
+    healthy = simulate(bench, inputs).frames     # the log restarts; the chamber is back
+    diag, _ = diagnose(bench, gap + healthy)
+    assert codes(diag)[0] == ("SENSOR_STALE", "front_left", True)
+    assert codes(diag)[-1] == ("SENSOR_STALE", "front_left", False)
+    assert diag.faults.active() == []
+
+
 # ------------------------------------------------------------------ outputs
 def test_summary_is_strict_json_with_the_documented_keys(pushrod_run):
     diag, _ = pushrod_run
