@@ -551,3 +551,38 @@ def _last_message(log: McapLog) -> bytes:
 def iter_messages_of(log: McapLog) -> list[bytes]:
     raw = log._w._stream.getvalue()
     return [m.data for _, _, m in make_reader(io.BytesIO(raw)).iter_messages()]
+
+
+def test_message_indexes_and_sequences_of_assembled_chunks(tmp_path, vehicle):
+    """Chunks assembled in one compiled call: per-channel sequence numbers count on across
+    chunks, the message indexes (read by the mcap package's indexed reader) put messages in
+    log-time order with ties in file order, and the statistics count every message."""
+    rng = random.Random(5)
+    path = tmp_path / "ix.mcap"
+    written = []
+    with McapLog.open(path, vehicle, "t", chunk_bytes=4096) as log:
+        cids = [log.add_topic(f"/t{k}", "airbrake_diag.HealthEvent") for k in range(3)]
+        for i in range(3000):
+            cid = rng.choice(cids)
+            t = 1_000 + i * 10 + rng.choice((0, 0, 0, -35, 7, -7))  # some out of order
+            data = b'{"i":%d}' % i
+            log.write_raw(cid, t, data)
+            written.append((cid, t, data))
+            if rng.random() < 0.01:
+                log.flush()
+        counts = log.counts
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        got = [(ch.id, m.log_time, m.publish_time, m.sequence, m.data)
+               for _, ch, m in reader.iter_messages(log_time_order=True)]
+        stats = reader.get_summary().statistics
+    seq: dict[int, int] = {}
+    want = []
+    for cid, t, data in written:
+        seq[cid] = seq.get(cid, 0) + 1
+        want.append((cid, t, t, seq[cid], data))
+    assert sorted(got, key=lambda r: (r[1], r[4])) == sorted(want, key=lambda r: (r[1], r[4]))
+    assert [r[1] for r in got] == sorted(r[1] for r in got)
+    assert stats.message_count == len(written)
+    assert counts == {**{t: 0 for t in counts}, **{f"/t{k}": seq[c] for k, c in enumerate(cids)}}
+    doctor(path)

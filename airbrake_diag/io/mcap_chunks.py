@@ -268,3 +268,84 @@ def scan_frame_chunk(buf, cid):
         pos = end
     return (code, n, out_t[:n], out_id[:n], out_flags[:n], out_dlen[:n], dbuf[:dpos], ok[:n],
             out_c0[:n], out_c1[:n], out_name[:n], names[:n_names], in_order)
+
+
+@_jit
+def assemble_chunk(cids, times, pubs, seqs, lens, blob, counts):
+    """The message records of one chunk, and their message indexes.
+
+    Message ``i`` goes to channel ``cids[i]`` with log time ``times[i]``, publish time
+    ``pubs[i]`` and the JSON ``blob[sum(lens[:i]):sum(lens[:i+1])]``. Its sequence number is
+    ``seqs[i]`` if that is >= 0, else its rank on its channel counting on from ``counts``
+    (messages before this chunk, per channel id; updated in place).
+
+    Returns ``(records, index, first, number, t_min, t_max)``: the records (opcode 0x05,
+    length, channel, sequence, log and publish time, data) back to back; per channel id ``c``
+    its message index, ``index[2 * first[c]:2 * (first[c] + number[c])]`` as (log time,
+    offset) pairs sorted by log time, ties in file order; the earliest and latest log time.
+    """
+    m = cids.shape[0]
+    n_ch = counts.shape[0]
+    total = 31 * m + blob.shape[0]
+    out = np.empty(total, np.uint8)
+    offsets = np.empty(m, np.int64)
+    number = np.zeros(n_ch, np.int64)
+    pos = 0
+    at = 0
+    t_min = times[0]
+    t_max = times[0]
+    for i in range(m):
+        c = cids[i]
+        number[c] += 1
+        if seqs[i] >= 0:
+            seq = seqs[i]
+        else:
+            seq = counts[c] + number[c]
+        n = lens[i]
+        offsets[i] = pos
+        out[pos] = 5
+        length = np.uint64(22 + n)
+        for k in range(8):
+            out[pos + 1 + k] = (length >> np.uint64(8 * k)) & np.uint64(0xFF)
+        out[pos + 9] = c & 0xFF
+        out[pos + 10] = (c >> 8) & 0xFF
+        s = np.uint64(seq)
+        for k in range(4):
+            out[pos + 11 + k] = (s >> np.uint64(8 * k)) & np.uint64(0xFF)
+        t = times[i]
+        p = pubs[i]
+        for k in range(8):
+            out[pos + 15 + k] = (t >> np.uint64(8 * k)) & np.uint64(0xFF)
+            out[pos + 23 + k] = (p >> np.uint64(8 * k)) & np.uint64(0xFF)
+        out[pos + 31:pos + 31 + n] = blob[at:at + n]
+        at += n
+        pos += 31 + n
+        if t < t_min:
+            t_min = t
+        if t > t_max:
+            t_max = t
+    counts += number
+    first = np.zeros(n_ch, np.int64)
+    for c in range(1, n_ch):
+        first[c] = first[c - 1] + number[c - 1]
+    fill = first.copy()
+    order = np.empty(m, np.int64)  # messages grouped by channel, in file order
+    for i in range(m):
+        order[fill[cids[i]]] = i
+        fill[cids[i]] += 1
+    index = np.empty(2 * m, np.uint64)
+    for c in range(n_ch):
+        a = first[c]
+        b = a + number[c]
+        sorted_ = True
+        for j in range(a + 1, b):
+            if times[order[j]] < times[order[j - 1]]:
+                sorted_ = False
+                break
+        group = order[a:b]
+        if not sorted_:
+            group = group[np.argsort(times[group], kind="mergesort")]
+        for j in range(b - a):
+            index[2 * (a + j)] = times[group[j]]
+            index[2 * (a + j) + 1] = np.uint64(offsets[group[j]])
+    return out, index, first, number, t_min, t_max

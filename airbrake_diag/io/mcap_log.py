@@ -297,12 +297,12 @@ class _ChunkWriter:
         self._crc = 0
         self._schemas: list[Schema] = []
         self._channels: dict[int, Channel] = {}
-        self._n: list[int] = [0]  # per channel id (index 0 unused): messages written
-        self._index: list[list[int]] = [[]]  # per channel: t, offset, t, offset... this chunk
-        self._parts: list[bytes] = []
-        self._chunk_len = 0
-        self._t_min = 1 << 64
-        self._t_max = -1
+        self._n: list[int] = [0]  # per channel id (index 0 unused): messages in past chunks
+        # the open chunk: channel id, log time, JSON of each message (flat), their record
+        # bytes, and (index, sequence, publish time) of messages with explicit ones
+        self._q: list = []
+        self._q_bytes = 0
+        self._explicit: list[tuple[int, int, int]] = []
         self._file_t_min = 1 << 64
         self._file_t_max = -1
         self._chunk_indexes: list[ChunkIndex] = []
@@ -339,7 +339,6 @@ class _ChunkWriter:
                           metadata=dict(metadata or {}))
         self._channels[channel.id] = channel
         self._n.append(0)
-        self._index.append([])
         self._write_record(channel)
         return channel.id
 
@@ -354,54 +353,62 @@ class _ChunkWriter:
 
     # -------------------------------------------------------------- messages
     def add(self, cid: int, t_ns: int, data: bytes) -> None:
-        """Append a message (log_time = publish_time = ``t_ns``, next sequence number)."""
-        seq = self._n[cid] + 1  # the sequence number is the message's rank on its channel
-        self._n[cid] = seq
-        off = self._chunk_len
-        ix = self._index[cid]
-        ix.append(t_ns)
-        ix.append(off)
-        n = len(data)
-        self._parts.append(_MSG_HEAD.pack(5, 22 + n, cid, seq, t_ns, t_ns))
-        self._parts.append(data)
-        self._chunk_len = off + _MSG_HEAD_SIZE + n
-        if t_ns < self._t_min:
-            self._t_min = t_ns
-        if t_ns > self._t_max:
-            self._t_max = t_ns
-        if self._chunk_len >= self._chunk_bytes:
+        """Append a message (log_time = publish_time = ``t_ns``, next sequence number).
+
+        Only queued: the records, sequence numbers and message indexes of a chunk are made
+        in one compiled call when it closes (:func:`mcap_chunks.assemble_chunk`).
+        """
+        self._q += (cid, t_ns, data)
+        size = self._q_bytes + _MSG_HEAD_SIZE + len(data)
+        self._q_bytes = size
+        if size >= self._chunk_bytes:
             self._end_chunk()
 
     def add_message(self, cid: int, log_time: int, data: bytes, publish_time: int,
                     sequence: int) -> None:
         """Append a message with explicit times and sequence (recovery)."""
-        self._n[cid] += 1
-        off = self._chunk_len
-        ix = self._index[cid]
-        ix.append(log_time)
-        ix.append(off)
-        n = len(data)
-        self._parts.append(_MSG_HEAD.pack(5, 22 + n, cid, sequence, log_time, publish_time))
-        self._parts.append(data)
-        self._chunk_len = off + _MSG_HEAD_SIZE + n
-        self._t_min = min(self._t_min, log_time)
-        self._t_max = max(self._t_max, log_time)
-        if self._chunk_len >= self._chunk_bytes:
-            self._end_chunk()
+        self._explicit.append((len(self._q) // 3, sequence, publish_time))
+        self.add(cid, log_time, data)
 
     def count(self, cid: int) -> int:
-        return self._n[cid]
+        return self._n[cid] + self._q[0::3].count(cid)
+
+    @property
+    def last_log_time(self) -> int:
+        """The latest log time written so far [ns] (-1 before the first message)."""
+        return max(max(self._q[1::3], default=-1), self._file_t_max)
 
     def _end_chunk(self) -> None:
-        if not self._parts:
+        q = self._q
+        if not q:
             return
-        raw = b"".join(self._parts)
-        self._parts.clear()
+        from airbrake_diag.io.mcap_chunks import assemble_chunk
+
+        m = len(q) // 3
+        times = np.array(q[1::3], np.uint64)
+        datas = q[2::3]
+        pubs = times
+        seqs = np.full(m, -1, np.int64)
+        if self._explicit:
+            pubs = times.copy()
+            for i, seq, pub in self._explicit:
+                seqs[i] = seq
+                pubs[i] = pub
+            self._explicit.clear()
+        counts = np.array(self._n, np.int64)
+        records, index, first, number, t0, t1 = assemble_chunk(
+            np.array(q[0::3], np.int64), times, pubs, seqs,
+            np.fromiter(map(len, datas), np.int64, m),
+            np.frombuffer(b"".join(datas), np.uint8), counts)
+        self._n = counts.tolist()
+        q.clear()
+        self._q_bytes = 0
+        raw = records.tobytes()
+        t0, t1 = int(t0), int(t1)
         crc = zlib.crc32(raw)
         packed = self._compress(raw) if self._compress is not None else raw
         name = self._compression.encode()
         body_len = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(packed)
-        t0, t1 = self._t_min, self._t_max
         head = (_CHUNK_HEAD.pack(Opcode.CHUNK, body_len, t0, t1, len(raw), crc)
                 + struct.pack("<I", len(name)) + name + struct.pack("<Q", len(packed)))
         chunk_start = self._pos
@@ -409,23 +416,20 @@ class _ChunkWriter:
         self._write(packed)
         index_start = self._pos
         offsets: dict[int, int] = {}
-        records = []
+        parts = []
         at = index_start
+        first, number = first.tolist(), number.tolist()
         for cid in self._channels:
-            ix = self._index[cid]
-            if not ix:
+            k = number[cid]
+            if not k:
                 continue
-            times = ix[0::2]
-            if any(a > b for a, b in zip(times, times[1:], strict=False)):
-                pairs = sorted(zip(times, ix[1::2], strict=True))
-                ix = [v for pair in pairs for v in pair]
-            rec = (struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + 8 * len(ix), cid, 8 * len(ix))
-                   + struct.pack(f"<{len(ix)}Q", *ix))
+            a = 2 * first[cid]
+            rec = (struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + 16 * k, cid, 16 * k)
+                   + index[a:a + 2 * k].astype("<u8").tobytes())
             offsets[cid] = at
             at += len(rec)
-            records.append(rec)
-            self._index[cid] = []
-        self._write(b"".join(records))
+            parts.append(rec)
+        self._write(b"".join(parts))
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=t0, message_end_time=t1, chunk_start_offset=chunk_start,
             chunk_length=index_start - chunk_start, message_index_offsets=offsets,
@@ -433,9 +437,6 @@ class _ChunkWriter:
             compressed_size=len(packed), uncompressed_size=len(raw)))
         self._file_t_min = min(self._file_t_min, t0)
         self._file_t_max = max(self._file_t_max, t1)
-        self._chunk_len = 0
-        self._t_min = 1 << 64
-        self._t_max = -1
 
     def flush(self) -> None:
         """Close the open chunk (if it has messages) and flush the stream (no fsync)."""
@@ -539,6 +540,9 @@ class McapLog:
         self._topics: dict[int, str] = {}
         self._by_topic: dict[str, int] = {}
         self._json_str: dict[str, bytes] = {}
+        self._frame_text: dict[tuple, tuple[bytes, bytes]] = {}
+        self._t_key: int | None = None  # the time of the last frame and its text
+        self._t_text = b""
         self._frames = self.add_topic(TOPIC_FRAMES, "airbrake_diag.CanFrame")
         self._treadle = self.add_topic(TOPIC_TREADLE, "airbrake_diag.TreadleSample")
         self._supply = self.add_topic(TOPIC_SUPPLY, "airbrake_diag.SupplySample")
@@ -653,10 +657,25 @@ class McapLog:
             self._w.add(self._frames, frame.t_ns, _frame_json(frame).encode())
             return
         data = frame.data
-        ch = self._json_str.get(frame.channel) or self._jb(frame.channel)
-        a = frame.arbitration_id
-        self._w.add(self._frames, frame.t_ns, (_FRAME_EXT if frame.is_extended else _FRAME_STD)
-                    % (frame.t_ns, a, a, len(data), _hexlify(data), ch))
+        t = frame.t_ns
+        if t != self._t_key:  # the frame's records print the same time
+            self._t_key = t
+            self._t_text = b"%d" % t
+        key = (frame.arbitration_id, len(data), frame.channel, frame.is_extended)
+        around = self._frame_text.get(key) or self._frame_around(key)
+        self._w.add(self._frames, t, b"".join((b'{"t_ns":', self._t_text, around[0],
+                                               _hexlify(data), around[1])))
+
+    def _frame_around(self, key: tuple) -> tuple[bytes, bytes]:
+        """What a frame's message prints around its time and data: the ``_FRAME_EXT`` or
+        ``_FRAME_STD`` text of its identifier, length and channel (cached)."""
+        a, n, channel, extended = key
+        mark = b"\x00DATA\x00"
+        text = (_FRAME_EXT if extended else _FRAME_STD) % (0, a, a, n, mark, self._jb(channel))
+        head, tail = text[len(b'{"t_ns":0'):].split(mark)
+        if len(self._frame_text) < 4096:
+            self._frame_text[key] = (head, tail)
+        return head, tail
 
     def write_records(self, records: Iterable) -> None:
         """Write pipeline records, each on its topic (unknown record types on
@@ -674,7 +693,9 @@ class McapLog:
     def _write_treadle(self, s: TreadleSample) -> None:
         f, x, c = s.pedal_force_n, s.plunger_mm, s.counter
         if (f + x) * 0.0 == 0.0 and c is not None:
-            data = _TREADLE % (s.t_ns, s.source_address, f, x, c)
+            t = s.t_ns
+            data = _TREADLE % (self._t_text if t == self._t_key else b"%d" % t,
+                               s.source_address, f, x, c)
         else:
             data = json_object((("t_ns", s.t_ns), ("source_address", s.source_address),
                              ("pedal_force_n", f), ("plunger_mm", x), ("counter", c)))
@@ -685,7 +706,9 @@ class McapLog:
         fast = p * 0.0 == 0.0 and c is not None
         if s.chamber_id is None:
             if fast:
-                data = _SUPPLY % (s.t_ns, s.source_address, p, c)
+                t = s.t_ns
+                data = _SUPPLY % (self._t_text if t == self._t_key else b"%d" % t,
+                                  s.source_address, p, c)
             else:
                 data = json_object((("t_ns", s.t_ns), ("source_address", s.source_address),
                                  ("pressure_kpa", p), ("counter", c)))
@@ -696,7 +719,9 @@ class McapLog:
             self._chamber_topics(s.chamber_id)
             cid = self._chamber_sig[s.chamber_id]
         if fast:
-            data = _CHAMBER_SAMPLE % (s.t_ns, self._json_str.get(s.chamber_id)
+            t = s.t_ns
+            data = _CHAMBER_SAMPLE % (self._t_text if t == self._t_key else b"%d" % t,
+                                      self._json_str.get(s.chamber_id)
                                       or self._jb(s.chamber_id), s.source_address, p, c)
         else:
             data = json_object((("t_ns", s.t_ns), ("chamber_id", s.chamber_id),
@@ -713,8 +738,10 @@ class McapLog:
                          e.supply_kpa)
         if (m + p + r + x + s) * 0.0 == 0.0:
             js = self._json_str
+            t = e.t_ns
             data = _ESTIMATE % (
-                e.t_ns, js.get(e.chamber_id) or self._jb(e.chamber_id), m, p, r, x,
+                self._t_text if t == self._t_key else b"%d" % t,
+                js.get(e.chamber_id) or self._jb(e.chamber_id), m, p, r, x,
                 js.get(e.valve_phase) or self._jb(e.valve_phase), e.chamber_phase, s,
                 _BOOL[e.resynced])
         else:
@@ -755,7 +782,7 @@ class McapLog:
             value = {"repr": repr(record)}
         t = getattr(record, "t_ns", None)
         if not isinstance(t, int) or t < 0:
-            t = max(self._w._t_max, self._w._file_t_max, 0)
+            t = max(self._w.last_log_time, 0)
         self._w.add(cid, t, json_value(value).encode())
 
     # -------------------------------------------------------------- lifetime
@@ -805,12 +832,13 @@ _FRAME_EXT = (b'{"t_ns":%d,"id":%d,"id_hex":"%08X","dlc":%d,"data":"%s","extende
               b'"error":false,"remote":false,"channel":%s}')
 _FRAME_STD = (b'{"t_ns":%d,"id":%d,"id_hex":"%03X","dlc":%d,"data":"%s","extended":false,'
               b'"error":false,"remote":false,"channel":%s}')
-_TREADLE = (b'{"t_ns":%d,"source_address":%d,"pedal_force_n":%.9g,"plunger_mm":%.9g,'
+# the time arrives as its text (%s): a frame's records repeat the frame's time
+_TREADLE = (b'{"t_ns":%s,"source_address":%d,"pedal_force_n":%.9g,"plunger_mm":%.9g,'
             b'"counter":%d}')
-_SUPPLY = b'{"t_ns":%d,"source_address":%d,"pressure_kpa":%.9g,"counter":%d}'
-_CHAMBER_SAMPLE = (b'{"t_ns":%d,"chamber_id":%s,"source_address":%d,"pressure_kpa":%.9g,'
+_SUPPLY = b'{"t_ns":%s,"source_address":%d,"pressure_kpa":%.9g,"counter":%d}'
+_CHAMBER_SAMPLE = (b'{"t_ns":%s,"chamber_id":%s,"source_address":%d,"pressure_kpa":%.9g,'
                    b'"counter":%d}')
-_ESTIMATE = (b'{"t_ns":%d,"chamber_id":%s,"measured_kpa":%.9g,"predicted_kpa":%.9g,'
+_ESTIMATE = (b'{"t_ns":%s,"chamber_id":%s,"measured_kpa":%.9g,"predicted_kpa":%.9g,'
              b'"residual_kpa":%.9g,"pushrod_mm":%.9g,"valve_phase":%s,"chamber_phase":%d,'
              b'"supply_kpa":%.9g,"resynced":%s}')
 
