@@ -130,6 +130,7 @@ class Pipeline:
             self._chambers[c.id] = _Chamber(c, BrakeModel(params), params.flow.p_atm_pa)
             self._chamber_src[c.id] = _Source(c.id, t_out)
         self._sources = [self._treadle, self._supply, *self._chamber_src.values()]
+        self._chamber_list = list(self._chambers.values())
         self.counters = dict.fromkeys(COUNTERS, 0)
         self._lo_kpa, self._hi_kpa = timing.out_of_range_kpa
         self._max_force = timing.max_pedal_force_n
@@ -274,33 +275,22 @@ class Pipeline:
 
     # The handlers below return the frame's records, or None (having changed nothing) when the
     # frame is not the common case; step() then hands it to step_reference(). Each is the
-    # inlined composition of codec.decode, _on_*, _accept for its common case.
-    @staticmethod
-    def _in_sequence(src: _Source, t: int, counter: int, data: bytes) -> bool:
-        """_accept would take the sample without an event."""
-        if src.stale or src.last_t_ns is None or t < src.last_t_ns:
-            return False
-        last = src.last_counter
-        if last is not None:
-            if counter == last and data == src.last_data:
-                return False
-            gap = (counter - last) % 251 - 1
-            if 0 < gap < 125:
-                return False
-        return True
-
+    # inlined composition of codec.decode, _on_*, _accept (taking the sample without an
+    # event: fresh source, not older, not a duplicate, no counter gap) for its common case.
     def _fast_treadle(self, t: int, data: bytes, payload: int, route: tuple) -> list | None:
         (_, src, f_at, f_mask, f_na, f_scale, f_off, x_at, x_mask, x_na, x_scale, x_off,
          c_at, c_mask, sa) = route
         raw_f = (payload >> f_at) & f_mask
         raw_x = (payload >> x_at) & x_mask
-        if raw_f >= f_na or raw_x >= x_na:
+        if raw_f >= f_na or raw_x >= x_na or src.stale or t < src.last_t_ns:
             return None
         force = raw_f * f_scale + f_off
         plunger = raw_x * x_scale + x_off
         counter = (payload >> c_at) & c_mask
-        if not (0.0 <= force <= self._max_force and 0.0 <= plunger <= self._max_plunger
-                and self._in_sequence(src, t, counter, data)):
+        last = src.last_counter
+        if not (0.0 <= force <= self._max_force and 0.0 <= plunger <= self._max_plunger) or (
+                last is not None and ((counter == last and data == src.last_data)
+                                      or 0 < (counter - last) % 251 - 1 < 125)):
             return None
         c = self.counters
         c["frames"] += 1
@@ -311,18 +301,21 @@ class Pipeline:
         src.window_count += 1
         out = [TreadleSample(t, sa, force, plunger, counter)]
         self._force_n = force
-        self._plunger_m = plunger * 1e-3
-        self._set_inputs(t, not self._supply.stale)
+        plunger_m = self._plunger_m = plunger * 1e-3
+        self._queue_inputs(t, not self._supply.stale, force, plunger_m)
         return out
 
     def _fast_supply(self, t: int, data: bytes, payload: int, route: tuple) -> list | None:
         _, src, p_at, p_mask, p_na, p_scale, p_off, c_at, c_mask, sa = route
         raw = (payload >> p_at) & p_mask
-        if raw >= p_na:
+        if raw >= p_na or src.stale or t < src.last_t_ns:
             return None
         p = raw * p_scale + p_off
         counter = (payload >> c_at) & c_mask
-        if not (self._lo_kpa <= p <= self._hi_kpa and self._in_sequence(src, t, counter, data)):
+        last = src.last_counter
+        if not self._lo_kpa <= p <= self._hi_kpa or (
+                last is not None and ((counter == last and data == src.last_data)
+                                      or 0 < (counter - last) % 251 - 1 < 125)):
             return None
         c = self.counters
         c["frames"] += 1
@@ -333,19 +326,31 @@ class Pipeline:
         src.window_count += 1
         out = [PressureSample(t, sa, "supply", None, p, counter)]
         self._supply_pa = self._p_atm + max(p, 0.0) * 1e3
-        self._set_inputs(t, not self._treadle.stale)
+        self._queue_inputs(t, not self._treadle.stale, self._force_n, self._plunger_m)
         return out
+
+    def _queue_inputs(self, t: int, live: bool, force_n: float, plunger_m: float) -> None:
+        """_set_inputs with the inputs at hand."""
+        supply = self._supply_pa if self._supply_pa is not None else self._p_atm
+        ts = t * 1e-9
+        for ch in self._chamber_list:
+            if live and not ch.needs_resync:
+                ch.model.set_inputs_at(ts, force_n, plunger_m, supply)
+            else:
+                ch.model.set_inputs(force_n, plunger_m, supply)
 
     def _fast_chamber(self, t: int, data: bytes, payload: int, route: tuple) -> list | None:
         _, src, p_at, p_mask, p_na, p_scale, p_off, c_at, c_mask, sa, ch, cid = route
         raw = (payload >> p_at) & p_mask
-        if raw >= p_na:
+        if (raw >= p_na or src.stale or t < src.last_t_ns or ch.needs_resync
+                or self._treadle.stale or self._supply.stale):
             return None
         p = raw * p_scale + p_off
         counter = (payload >> c_at) & c_mask
-        if (ch.needs_resync or self._treadle.stale or self._supply.stale
-                or not self._lo_kpa <= p <= self._hi_kpa
-                or not self._in_sequence(src, t, counter, data)):
+        last = src.last_counter
+        if not self._lo_kpa <= p <= self._hi_kpa or (
+                last is not None and ((counter == last and data == src.last_data)
+                                      or 0 < (counter - last) % 251 - 1 < 125)):
             return None
         c = self.counters
         c["frames"] += 1
@@ -355,7 +360,13 @@ class Pipeline:
         src.last_data = data
         src.window_count += 1
         sample = PressureSample(t, sa, "chamber", cid, p, counter)
-        self._advance_models(t)
+        t_model = self._t_model_ns
+        if t_model is None or t > t_model:  # _advance_models (inputs are live)
+            self._t_model_ns = t
+            ts = t * 1e-9
+            for other in self._chamber_list:
+                if not other.needs_resync:
+                    other.model.advance_to(ts)
         model = ch.model
         p_atm = ch.p_atm
         predicted_kpa = (model.chamber_pa - p_atm) * 1e-3
