@@ -34,8 +34,11 @@ What is timed
   change of machine load hits all alike:
 
   - reading only: ``open_frames(path)`` and iterating its frames (per format);
-  - ``Pipeline.step`` only, on the frames in memory (a fresh pipeline each run); also
-    ``FrameCodec.decode`` alone on the same frames, the decoding share of a step;
+  - ``Pipeline.step`` only, on the frames in memory (a fresh pipeline each run; the records
+    dropped, as a replay drops them after writing); as a baseline ``Pipeline.step_reference``,
+    the plain rules without the steady-state shortcut (the same records), and
+    ``FrameCodec.decode`` alone on the same frames (what the reference path decodes with;
+    the shortcut inlines its decoding);
   - ``McapLog`` writing only: the frames and the records of the pipeline run precomputed,
     written as ``replay_frames`` writes them (``write_frame``, then ``write_records``), file
     open and close included.
@@ -189,8 +192,20 @@ def read_only(path: Path) -> int:
     return n
 
 
-def pipeline_only(vehicle: VehicleConfig, frames: list[RawFrame]) -> list[list]:
-    """``Pipeline.step`` on every frame (a fresh pipeline); the records of each frame."""
+def pipeline_only(vehicle: VehicleConfig, frames: list[RawFrame], reference: bool = False
+                  ) -> int:
+    """``Pipeline.step`` (or ``step_reference``) on every frame (a fresh pipeline), the records
+    dropped as a replay drops them; the number of records."""
+    p = Pipeline(vehicle)
+    step = p.step_reference if reference else p.step
+    n = 0
+    for f in frames:
+        n += len(step(f))
+    return n
+
+
+def pipeline_records(vehicle: VehicleConfig, frames: list[RawFrame]) -> list[list]:
+    """The records of every frame (for the writing stage; not timed)."""
     step = Pipeline(vehicle).step
     return [step(f) for f in frames]
 
@@ -339,7 +354,9 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
             warm_up(vehicle)
             jit_s = time.perf_counter() - t0
             t0 = time.perf_counter()
-            records = pipeline_only(vehicle, frames)
+            records = pipeline_records(vehicle, frames)
+            pipeline_only(vehicle, frames)
+            pipeline_only(vehicle, frames, reference=True)
             for kind in FORMATS:
                 replay_once(paths[kind], d / f"warm-{kind}.mcap")
                 read_only(paths[kind])
@@ -354,7 +371,7 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
             e2e = {k: Timing() for k in FORMATS}
             loop = {k: Timing() for k in FORMATS}
             read = {k: Timing() for k in FORMATS}
-            step_t, decode_t, write_t = Timing(), Timing(), Timing()
+            step_t, ref_t, decode_t, write_t = Timing(), Timing(), Timing(), Timing()
             outputs: dict[str, dict[str, Any]] = {}
             for r in range(repeats):
                 for kind in FORMATS:
@@ -368,8 +385,10 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
                     read[kind].add(cpu, wall)
                     if count != n:
                         raise RuntimeError(f"{kind}: read {count} of {n} frames")
-                cpu, wall, records = _timed(lambda: pipeline_only(vehicle, frames))
+                cpu, wall, _ = _timed(lambda: pipeline_only(vehicle, frames))
                 step_t.add(cpu, wall)
+                cpu, wall, _ = _timed(lambda: pipeline_only(vehicle, frames, reference=True))
+                ref_t.add(cpu, wall)
                 cpu, wall, _ = _timed(lambda: decode_only(vehicle, frames))
                 decode_t.add(cpu, wall)
                 cpu, wall, _ = _timed(lambda: write_only(vehicle, frames, records,
@@ -422,7 +441,9 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
             show(f"read_{kind}", f"reading only ({label}: open_frames + iterate)", read[kind],
                  ref, 2)
             show(f"step_{kind}", "Pipeline.step only (frames in memory)", step_t, ref, 2)
-            show(f"decode_{kind}", "of which FrameCodec.decode", decode_t, ref, 4)
+            show(f"reference_{kind}", "(Pipeline.step_reference, no shortcut)", ref_t, ref, 4)
+            show(f"decode_{kind}", "(FrameCodec.decode alone, as it decodes)", decode_t, ref,
+                 4)
             show(f"write_{kind}", "McapLog writing only (records precomputed)", write_t, ref, 2)
             other = Timing([e - a - b - c for e, a, b, c in zip(
                 ref.cpu_s, read[kind].cpu_s, step_t.cpu_s, write_t.cpu_s, strict=True)],
@@ -444,8 +465,8 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
             + ("yes" if report["output_check"]["same_records_both_formats"] else "NO"))
 
         if profile_rows:
-            out(f"\ncProfile of one end-to-end replay (MCAP in; the profiler adds ~0.5 us per "
-                f"Python call, so pure-Python functions look dearer than they are)")
+            out("\ncProfile of one end-to-end replay (MCAP in; the profiler adds ~0.5 us per "
+                "Python call, so pure-Python functions look dearer than they are)")
             out(f"  {'own us/frame':>12s} {'cum us/frame':>12s} {'calls':>8s} {'own':>5s}  "
                 f"function")
             for p in profile_rows:
@@ -466,6 +487,10 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
                     key=lambda k: rows[k]["us_per_frame"])
         out(f"  the dearest stage: {rows[worst]['stage']}, {rows[worst]['us_per_frame']:.1f} "
             f"us/frame = {rows[worst]['x_budget']:.2f}x the whole budget")
+        speedup = ref_t.cpu / step_t.cpu if step_t.cpu > 0 else math.inf
+        report["step_vs_reference_x"] = speedup
+        out(f"  Pipeline.step with its steady-state shortcut: {speedup:.2f}x the speed of "
+            f"step_reference (the same records; tests/test_pipeline_fastpath.py)")
         report["verdicts"] = verdicts
         load1 = loadavg()
         report["meta"]["loadavg_at_end"] = load1

@@ -72,8 +72,12 @@ def test_replay_bench_log_and_stages(bench_replay, vehicle, tmp_path):
         assert list(read_frames(out)) == frames  # every frame, unchanged
         outputs[kind] = res["records"]
     assert outputs["mcap"] == outputs["candump"]
-    records = bench_replay.pipeline_only(vehicle, frames)
+    records = bench_replay.pipeline_records(vehicle, frames)
     assert len(records) == len(frames)
+    n_records = sum(len(r) for r in records)
+    # the timed step stage and its baseline do the same work
+    assert bench_replay.pipeline_only(vehicle, frames) == n_records
+    assert bench_replay.pipeline_only(vehicle, frames, reference=True) == n_records
     assert bench_replay.decode_only(vehicle, frames) == len(frames)
     counts = bench_replay.write_only(vehicle, frames, records, tmp_path / "write.mcap")
     assert counts == outputs["mcap"]  # the write stage writes what a replay writes
@@ -93,12 +97,13 @@ def test_replay_bench_main_quick(bench_replay, tmp_path, capsys):
     for kind in bench_replay.FORMATS:
         check = data["output_check"][kind]
         assert check["complete"] and check["frames_in_output"] == check["frames_replayed"] == n
-        for stage in ("e2e", "loop", "read", "step", "decode", "write"):
+        for stage in ("e2e", "loop", "read", "step", "reference", "decode", "write"):
             row = data["stages"][f"{stage}_{kind}"]
             assert row["us_per_frame"] > 0 and row["x_budget"] > 0
     assert data["output_check"]["same_records_both_formats"]
     assert set(data["verdicts"]) == set(bench_replay.FORMATS)
     assert len(data["profile"]) == 5
+    assert data["step_vs_reference_x"] > 0
     assert data["meta"]["loadavg_at_start"] is not None
 
 
