@@ -66,7 +66,7 @@ from airbrake_diag.diagnostics.dm1_broadcast import (
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.diagnostics.faults import FaultEdge
 from airbrake_diag.errors import ConfigError
-from airbrake_diag.pipeline import Pipeline
+from airbrake_diag.pipeline import BACKWARD_JUMP_S, Pipeline
 from airbrake_diag.records import ChamberEstimate, HealthEvent, RawFrame
 from airbrake_diag.sdnotify import SystemdNotifier, watchdog_period_s
 from airbrake_diag.vehicle import BusConfig, VehicleConfig
@@ -767,6 +767,7 @@ class Daemon:
         the pipeline so that a transient fit (tens of ms, once per application) never delays
         the residuals."""
         get = self._diag_in.get
+        diag_now = 0
         try:
             while True:
                 try:
@@ -780,8 +781,22 @@ class Daemon:
                     if self.stream is not None:
                         self._publish(records)
                     self._diagnose(records, batch)
-                if self._dm1 is not None and self._clock_ref is not None:
-                    self._dm1_due(batch)
+                    now_ns = self.diagnostics.last_t_ns
+                elif self._clock_ref is not None:
+                    # a quiet bus: time-evidence faults (a silent sensor) and DM1 go on by
+                    # the frame clock
+                    now_ns = max(self._frame_clock_ns(), self.diagnostics.last_t_ns or 0)
+                    self._diagnose_tick(now_ns, batch)
+                else:
+                    now_ns = None
+                if now_ns is not None:
+                    # never backwards (a record after a quiet-bus tick may be a little
+                    # older), unless the frame clock really jumped back
+                    if now_ns >= diag_now - int(BACKWARD_JUMP_S * 1e9):
+                        now_ns = max(now_ns, diag_now)
+                    diag_now = now_ns
+                if self._dm1 is not None and now_ns is not None:
+                    self._dm1_due(now_ns, batch)
                 if batch:
                     self._to_writer(batch)
             if self._clock_ref is not None:
@@ -838,8 +853,23 @@ class Daemon:
                 self.stats.fault_edges += 1
                 self.printer.line(edge_line(r))
 
-    def _dm1_due(self, batch: list) -> None:
-        msg = self._dm1.due(self._clock_ref[0], self.diagnostics.faults.active())
+    def _diagnose_tick(self, t_ns: int, batch: list) -> None:
+        try:
+            extra = self.diagnostics.tick(t_ns)
+        except Exception as exc:  # noqa: BLE001
+            self.stats.diagnostics_errors += 1
+            self._emit("diagnostics_error", "diagnostics", _describe(exc))
+            return
+        if extra:
+            batch.append(_DiagBatch(extra))
+            self._print_edges(extra)
+            if self.stream is not None:
+                self._publish(extra)
+
+    def _dm1_due(self, t_ns: int, batch: list) -> None:
+        """DM1 due at diagnostics time ``t_ns`` (the time of the records just diagnosed, so
+        that /diag/active never precedes the edges that made it)."""
+        msg = self._dm1.due(t_ns, self.diagnostics.faults.active())
         if msg is None:
             return
         batch.append(_ActiveItem(msg))

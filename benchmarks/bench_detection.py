@@ -447,11 +447,18 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cases = build_cases(args.quick)
     t0 = time.monotonic()
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            results = list(pool.map(run_case, cases, chunksize=1))
-    else:
-        results = [run_case(c) for c in cases]
+    results = []
+    pool = ProcessPoolExecutor(args.jobs) if args.jobs > 1 else None
+    try:
+        runs = pool.map(run_case, cases, chunksize=1) if pool else map(run_case, cases)
+        for k, r in enumerate(runs, 1):
+            results.append(r)
+            if k % 10 == 0 or k == len(cases):
+                print(f"  {k}/{len(cases)} runs, {time.monotonic() - t0:.0f} s", file=sys.stderr,
+                      flush=True)
+    finally:
+        if pool is not None:
+            pool.shutdown()
     wall = time.monotonic() - t0
     agg = aggregate(results)
     meta = {"date": time.strftime("%Y-%m-%d"), "version": __version__,

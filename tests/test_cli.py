@@ -264,6 +264,10 @@ def test_demo_runs_the_daemon_on_recorded_logs(tmp_path, capsys):
     assert len(raised) == 1 and "PUSHROD_OUT_OF_ADJUSTMENT front_left" in raised[0]
     assert "faults found in pushrod_50mm.mcap: PUSHROD_OUT_OF_ADJUSTMENT" in stdout
     assert "faults found in fault_free_90.mcap: none" in stdout
+    # where the report and the live page are; the report names the fault
+    assert f"inspection report: {out_dir / 'report.html'}" in stdout
+    assert "PUSHROD_OUT_OF_ADJUSTMENT" in (out_dir / "report.html").read_text()
+    assert "live inspector page while the demo runs: http://127.0.0.1:" in stdout
     assert (out_dir / "apply_exhaust_90.png").stat().st_size > 20_000
 
 

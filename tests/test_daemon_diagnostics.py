@@ -263,20 +263,11 @@ def test_a_quiet_bus_raises_sensor_stale_and_broadcasts_it(quiet_bus):
     assert Dtc(520197, 9, 1) in dtcs and lamps["amber"] == 1
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: the daemon schedules DM1 on the time of the last received frame "
-    "(Daemon._dm1_due uses self._clock_ref[0], not _frame_clock_ns()); when the bus goes "
-    "quiet the clock stops, so after the change broadcast (SENSOR_STALE) no further DM1 "
-    "goes out at all instead of one every second"))
 def test_dm1_keeps_its_1_hz_when_the_bus_goes_quiet(quiet_bus):
     _, after = quiet_bus
     assert len(after) >= 3
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: /diag/active is stamped with the last received frame's time, while an edge "
-    "raised on a quiet bus is stamped with the tick's frame clock (later): the active list "
-    "that carries SENSOR_STALE is logged before the edge that raised it"))
 def test_the_active_list_never_precedes_the_edges_that_made_it(quiet_bus):
     r, _ = quiet_bus
     raised = {}

@@ -321,12 +321,6 @@ def test_out_of_range_from_the_first_frame_raises_only_out_of_range(bench):
     assert codes(diag) == [("SENSOR_OUT_OF_RANGE", "front_left", True)]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: a chamber sensor that sends out-of-range values after valid ones also raises "
-    "SENSOR_STALE ('no chamber pressure frames', FMI 9 abnormal update rate) although its "
-    "frames arrive at the full rate: the pipeline does not accept out-of-range samples, "
-    "marks the source stale after 10 periods, and the engine raises SENSOR_STALE beside "
-    "SENSOR_OUT_OF_RANGE. Out of range from the first frame raises OUT_OF_RANGE only."))
 def test_out_of_range_after_valid_frames_raises_only_out_of_range(bench):
     inputs = build_scenario("apply_exhaust_90", bench.model)
     sim = simulate(bench, inputs, sensor=SensorSpec(noise_std=0.3, stuck_from_s=0.5,
@@ -369,11 +363,6 @@ def test_a_faulty_plant_across_a_clock_jump_still_raises_once(bench):
     assert codes(diag) == [("PUSHROD_OUT_OF_ADJUSTMENT", "front_left", True)]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: a chamber that is stale when the frame clock jumps back stays stale for ever: "
-    "after the restart the pipeline emits no 'fresh' event (it forgot the source), and "
-    "Diagnostics._on_event('time_jump_back') does not reset _ChamberDiag.stale, so "
-    "SENSOR_STALE is never cleared although the chamber sends again"))
 def test_a_stale_chamber_clears_after_the_log_restarts_with_its_frames(bench):
     inputs = build_scenario("apply_exhaust_90", bench.model)
     gap = simulate(bench, inputs, sensor=SensorSpec(noise_std=0.3, gap_s=(1.0, 3.5))).frames

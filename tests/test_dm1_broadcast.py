@@ -114,11 +114,6 @@ def test_a_clock_that_jumps_far_back_does_not_silence_the_broadcast():
     assert b.due(T0, [PUSHROD]) is not None     # a log restarted 100 s earlier
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: Dm1Broadcaster.due only treats a clock jump back of more than 10 periods (10 s) "
-    "as a jump; after a jump back of 1..10 s (the pipeline restarts at 1 s) nothing is "
-    "broadcast until the clock passes the old next time again: DM1 is silent for up to "
-    "10 s (J1939-73 wants it every second)"))
 def test_a_clock_that_jumps_back_a_few_seconds_keeps_broadcasting_every_second():
     b = Dm1Broadcaster(SA)
     assert b.due(T0 + 5 * S, [PUSHROD]) is not None

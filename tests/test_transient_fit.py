@@ -86,11 +86,6 @@ def test_measurements_of_another_length_are_a_clear_error(params, snap):
         fit_transient(params, t, f, x, s, z[:50], (25.4, 1.0), dt_s=DT)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: fit_transient does not check that force/plunger/supply have the length of t_s; "
-    "kernel.simulate_series reads a short array past its end (undefined memory): a garbage "
-    "fit (rms ~380 kPa), a ZeroDivisionError, or by luck a good fit, instead of a clear "
-    "error about the length"))
 @pytest.mark.parametrize("short", ["force", "plunger", "supply"])
 def test_inputs_of_another_length_are_a_clear_error(params, snap, short):
     t, f, x, s, z = measured_window(params, snap, 25.4, 1.0)
@@ -101,10 +96,6 @@ def test_inputs_of_another_length_are_a_clear_error(params, snap, short):
                       (25.4, 1.0), dt_s=DT)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: fit_transient documents t_s as strictly increasing but does not check it: "
-    "times in reverse order return the starting point (25.4 mm, 1.0) as the 'fit' "
-    "(rms 380 kPa) instead of an error"))
 def test_times_that_do_not_increase_are_a_clear_error(params, snap):
     t, f, x, s, z = measured_window(params, snap, 25.4, 1.0)
     with pytest.raises(ValueError, match="increasing"):

@@ -307,7 +307,7 @@ def start_stream(args, vehicle):
     host, port = parse_serve(args.serve)
     token = args.token or os.environ.get("AIRBRAKE_STREAM_TOKEN") or None
     try:
-        hub = StreamHub(host, port, token=token, chambers=[c.id for c in vehicle.chambers])
+        hub = StreamHub(host, port, token=token, vehicle=vehicle)
         hub.start()
     except (ConfigError, StreamError, OSError) as exc:
         raise AirbrakeDiagError(f"alert stream: {exc}") from exc

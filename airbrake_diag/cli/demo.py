@@ -80,10 +80,16 @@ def run(args: argparse.Namespace) -> int:
         vehicle, bus=dataclasses.replace(vehicle.bus, interface="virtual", channel=channel))
     log_path = out_dir / "daemon.mcap"
     stream = open(log_path, "wb")  # noqa: SIM115 - the daemon's writer closes it
+    from airbrake_diag.stream import StreamHub
+
+    hub = StreamHub("127.0.0.1", 0, vehicle=vehicle)
+    hub.start()
     daemon = Daemon(vehicle, lambda: McapLog(stream, vehicle, software_version=__version__),
-                    events=sys.stdout)
+                    events=sys.stdout, stream=hub)
     print(f"airbrake-diag demo: daemon on virtual bus {channel!r}, vehicle {vehicle.name!r}, "
           f"log {log_path}")
+    print(f"live inspector page while the demo runs: http://127.0.0.1:{hub.port}/ "
+          f"(alerts: airbrake-diag alerts --url {hub.url})", flush=True)
     switch = sys.getswitchinterval()
     sys.setswitchinterval(0.001)
     windows: list[tuple[str, float, float]] = []
@@ -117,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         sys.setswitchinterval(switch)
         if not stream.closed and (daemon.finished or not daemon.started):
             stream.close()
+        hub.stop()
     summary = daemon.summary()
     stats = summary.get("stats", summary)
     print("\nwhat the daemon saw:")
@@ -161,8 +168,16 @@ def run(args: argparse.Namespace) -> int:
         plot_run(png, inputs, result, params,
                  f"apply_exhaust_90: {SCENARIOS['apply_exhaust_90'].description}")
         print(f"\nsimulator plot: {png}")
+    report_path = out_dir / "report.html"
+    from airbrake_diag.report.html import render_html
+    from airbrake_diag.report.load import load_report
+
+    report_path.write_text(render_html(load_report(log_path, vehicle)))
     print(f"daemon log: {log_path} (replay it: airbrake-diag replay {log_path} --out "
           f"{out_dir / 'replayed.mcap'})")
+    print(f"inspection report: {report_path} (open it in a browser)")
+    print(f"live inspector page: airbrake-diag replay {log_path} --realtime --serve 8765 "
+          f"--linger 600, then open http://127.0.0.1:8765/")
     if daemon.failure is not None:
         print(f"airbrake-diag demo: error: {daemon.failure}", file=sys.stderr)
         return 1

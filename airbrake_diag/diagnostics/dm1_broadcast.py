@@ -44,9 +44,11 @@ class Dm1Broadcaster:
         """The broadcast due at ``t_ns`` [ns] for these active faults, or None."""
         key = tuple((a.spn, a.fmi, a.occurrences) for a in active)
         changed = key != self._last_key
-        if not changed and self._next_ns is not None and t_ns < self._next_ns:
-            if t_ns >= self._next_ns - 10 * self.period_ns:   # clock did not jump back
-                return None
+        # not due: unchanged and within the period since the last broadcast (a clock that
+        # went back before the last broadcast restarts the period at once)
+        if (not changed and self._next_ns is not None
+                and self._next_ns - self.period_ns <= t_ns < self._next_ns):
+            return None
         self._last_key = key
         self._next_ns = t_ns + self.period_ns
         amber = any(a.severity == "amber" for a in active)

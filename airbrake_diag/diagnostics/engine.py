@@ -268,6 +268,7 @@ class _ChamberDiag:
         # NIS CUSUM
         self.cusum = 0.0
         self.stuck_pending = False
+        self.last_t_ns: int | None = None
         self.stale = False
         self.oor_pending = False
         self.last_estimate: Estimate | None = None
@@ -296,6 +297,7 @@ class Diagnostics:
         self._last_inputs: tuple | None = None
         self.t0_ns: int | None = None
         self._t_eval_ns: int | None = None
+        self._t_seen_ns: int | None = None
         self._eval_period_ns = int(self.cfg.decisions.time_eval_period_s * 1e9)
         self.edges: list[FaultEdge] = []
         self.applications: list[ApplicationReport] = []
@@ -320,8 +322,13 @@ class Diagnostics:
                 if r.kind == "supply":
                     self._on_supply(r, out)
             elif kind is HealthEvent:
+                if r.kind == "time_jump_back":
+                    self._t_seen_ns = r.t_ns      # the clock restarts
+                else:
+                    self._first(r.t_ns)
                 self._on_event(r, out)
             elif kind is HealthSnapshot:
+                self._first(r.t_ns)
                 self._eval_time(r.t_ns, out, force=True)
         return out
 
@@ -337,6 +344,20 @@ class Diagnostics:
             if app is not None:
                 self._finish_application(cd, app, out)
         return out
+
+    def tick(self, t_ns: int) -> list:
+        """Let time-evidence faults (a silent sensor) progress without records, e.g. on a
+        quiet bus; returns the fault edges due by ``t_ns``."""
+        out: list = []
+        if self.t0_ns is not None:
+            self._first(t_ns)
+            self._eval_time(t_ns, out, force=True)
+        return out
+
+    @property
+    def last_t_ns(self) -> int | None:
+        """The latest record time seen [ns] (the diagnostics' own clock)."""
+        return self._t_seen_ns
 
     def estimates(self) -> dict[str, dict]:
         """Per-chamber final estimates with sigma (leak at 90 psig, psi/min)."""
@@ -383,6 +404,8 @@ class Diagnostics:
     def _first(self, t_ns: int) -> None:
         if self.t0_ns is None:
             self.t0_ns = t_ns
+        if self._t_seen_ns is None or t_ns > self._t_seen_ns:
+            self._t_seen_ns = t_ns
 
     def _queue_inputs(self, t_ns: int) -> None:
         supply_pa = self._p_atm + max(self._supply_kpa or 0.0, 0.0) * 1e3
@@ -418,6 +441,13 @@ class Diagnostics:
         if ev.kind == "time_jump_back":
             self.faults.restart_timers()
             for c in self._chambers.values():
+                # the application open before the jump is closed (incomplete), not lost
+                if c.last_t_ns is not None:
+                    app = c.detector.flush(c.last_t_ns)
+                    if app is not None:
+                        self._finish_application(c, app, out)
+                # the pipeline restarts every source without a "fresh" event
+                c.stale = False
                 c.detector = ApplicationDetector(c.id, self.cfg.criteria)
                 c.fit_buf = None
                 c.hold = c.best_hold = None
@@ -446,6 +476,7 @@ class Diagnostics:
         if cd is None:
             return
         z = e.measured_kpa
+        cd.last_t_ns = t
         supply_kpa = self._supply_kpa if self._supply_kpa is not None else e.supply_kpa
         supply_pa = self._p_atm + max(supply_kpa, 0.0) * 1e3
         t_s = t * 1e-9
@@ -682,7 +713,10 @@ class Diagnostics:
             return
         self._t_eval_ns = t_ns
         for cd in self._chambers.values():
-            edge = self.faults.observe_time(t_ns, "SENSOR_STALE", cd.id, cd.stale,
+            # frames that arrive out of range make the source stale in the pipeline too:
+            # that is SENSOR_OUT_OF_RANGE, not a silent sensor
+            stale = cd.stale and not cd.oor_pending
+            edge = self.faults.observe_time(t_ns, "SENSOR_STALE", cd.id, stale,
                                             "no chamber pressure frames")
             if edge is not None:
                 self._edge(edge, out)

@@ -113,6 +113,14 @@ def fit_transient(params: ModelParams, t_s: np.ndarray, force_n: np.ndarray,
     z = np.asarray(measured_kpa, dtype=np.float64)
     if len(t) < 10:
         raise ValueError(f"a transient fit needs at least 10 samples, got {len(t)}")
+    lengths = {"t_s": len(t), "force_n": len(f), "plunger_m": len(x), "supply_pa": len(ps),
+               "measured_kpa": len(z)}
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"a transient fit needs inputs of one length, got {lengths}")
+    if not np.all(np.diff(t) > 0.0):
+        raise ValueError("a transient fit needs strictly increasing sample times")
+    if not all(np.all(np.isfinite(a)) for a in (t, f, x, ps, z)):
+        raise ValueError("a transient fit needs finite inputs (no NaN or inf)")
     model = TransientModel(params, leak_area_m2, dt_s)
     p0 = model._p_atm + max(float(z[0]), 0.0) * 1e3
 
