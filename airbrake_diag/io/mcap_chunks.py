@@ -349,3 +349,23 @@ def assemble_chunk(cids, times, pubs, seqs, lens, blob, counts):
             index[2 * (a + j)] = times[group[j]]
             index[2 * (a + j) + 1] = np.uint64(offsets[group[j]])
     return out, index, first, number, t_min, t_max
+
+
+_ready = False
+
+
+def warm_up() -> None:
+    """Load (or, with nothing cached, compile: seconds) both compiled functions now, so that
+    a log's first chunk is not held up by them. Cheap after the first call in a process;
+    :class:`~airbrake_diag.io.mcap_log.McapLog` calls it when it opens."""
+    global _ready
+    if _ready:
+        return
+    message = b'{"t_ns":1}'
+    one = np.ones(1, np.int64)
+    records, _, _, _, _, _ = assemble_chunk(one, np.zeros(1, np.uint64), np.zeros(1, np.uint64),
+                                            -one, np.array([len(message)], np.int64),
+                                            np.frombuffer(message, np.uint8),
+                                            np.zeros(2, np.int64))
+    scan_frame_chunk(records, 1)
+    _ready = True

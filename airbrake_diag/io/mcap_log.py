@@ -531,6 +531,9 @@ class McapLog:
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, dbc_text: str | None = None) -> None:
         import mcap
 
+        from airbrake_diag.io import mcap_chunks
+
+        mcap_chunks.warm_up()  # the compiled chunk code: now, not at the first flush
         self.vehicle = vehicle
         self._owned: BinaryIO | None = None
         self._w = _ChunkWriter(
