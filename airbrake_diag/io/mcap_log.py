@@ -12,13 +12,14 @@ and the same flush calls, the whole file is byte-identical.
 
 Why not ``mcap.writer.Writer``: its ``add_message`` costs ~7 us per message on the project
 machines (a dataclass, a ``BytesIO`` and seven small writes per message; 2.3 messages per
-frame). :class:`_ChunkWriter` keeps mcap's record classes for everything but the hot path and
-packs a message record with one ``struct`` call into a list joined once per chunk: ~1 us
-including compression. Layout
-(the same as mcap's writer): magic, header, schemas, channels and metadata as data-section
-records, chunks (zstd level 1 by default, or lz4) each followed by its message indexes, data
-end with the data-section CRC, then a summary (schemas, channels, statistics, chunk and
-metadata indexes; no empty groups) with summary offsets, footer, magic.
+frame). :class:`_ChunkWriter` keeps mcap's record classes for everything but the hot path:
+a message is only queued (channel, time, JSON), and a chunk's message records, sequence numbers
+and message indexes are assembled in one compiled call when it closes
+(:func:`airbrake_diag.io.mcap_chunks.assemble_chunk`): ~0.6 us per message including
+compression. Layout (the same as mcap's writer): magic, header, schemas, channels and metadata
+as data-section records, chunks (zstd level 1 by default, or lz4) each followed by its message
+indexes, data end with the data-section CRC, then a summary (schemas, channels, statistics,
+chunk and metadata indexes; no empty groups) with summary offsets, footer, magic.
 
 Reading: :func:`read_frames` and :func:`iter_messages` use :class:`_Scanner`, a linear reader
 that checks every record length against the file size before reading it, so a file cut by
