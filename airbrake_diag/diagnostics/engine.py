@@ -113,6 +113,8 @@ class DiagnosticsConfig:
     decisions: DecisionConfig = DecisionConfig()
     evidence: EvidenceConfig = EvidenceConfig()
     ekf_update_every: int = 10
+    ekf_update_every_at_rest: int = 50       # brake released and idle
+    ekf_rest_kpa: float = 10.0
     catalogue_path: str = ""
 
 
@@ -143,6 +145,8 @@ def load_diagnostics_config(path: str | Path | None = None) -> DiagnosticsConfig
         decisions=_section(DecisionConfig, data.get("decisions", {}), str(path), "decisions"),
         evidence=_section(EvidenceConfig, data.get("evidence", {}), str(path), "evidence"),
         ekf_update_every=int(data.get("ekf_update_every", 10)),
+        ekf_update_every_at_rest=int(data.get("ekf_update_every_at_rest", 50)),
+        ekf_rest_kpa=float(data.get("ekf_rest_kpa", 10.0)),
         catalogue_path=str(catalogue))
     if cfg.evidence.supply_kind not in ("auto", "reservoir", "regulated"):
         raise ConfigError(f"{path}: [evidence] supply_kind must be auto, reservoir or regulated")
@@ -294,6 +298,7 @@ class Diagnostics:
         self._force_n = 0.0
         self._plunger_mm = 0.0
         self._supply_kpa: float | None = None
+        self._supply_fresh = False
         self._last_inputs: tuple | None = None
         self.t0_ns: int | None = None
         self._t_eval_ns: int | None = None
@@ -428,13 +433,9 @@ class Diagnostics:
     def _on_supply(self, s: PressureSample, out: list) -> None:
         self._first(s.t_ns)
         self._supply_kpa = s.pressure_kpa
+        self._supply_fresh = True
         self._queue_inputs(s.t_ns)
-        fm = self.faults
-        for code, limit_kpa in self._low_supply:
-            edge = fm.observe_time(s.t_ns, code, None, s.pressure_kpa < limit_kpa,
-                                   f"supply {s.pressure_kpa / _PSI_KPA:.1f} psig")
-            if edge is not None:
-                self._edge(edge, out)
+        self._eval_time(s.t_ns, out)
 
     def _on_event(self, ev: HealthEvent, out: list) -> None:
         cd = self._chambers.get(ev.source)
@@ -490,7 +491,9 @@ class Diagnostics:
             cd.needs_resync = False
         else:
             cd.n_samples += 1
-            if cd.n_samples >= self.cfg.ekf_update_every:
+            every = (self.cfg.ekf_update_every if cd.detector.start_ns is not None
+                     or z > self.cfg.ekf_rest_kpa else self.cfg.ekf_update_every_at_rest)
+            if cd.n_samples >= every:
                 cd.n_samples = 0
                 est = cd.est.update(t, z)
                 self.n_ekf_updates += 1
@@ -712,6 +715,15 @@ class Diagnostics:
                 self._eval_period_ns:
             return
         self._t_eval_ns = t_ns
+        if self._supply_fresh:
+            # the supply's conditions on its latest sample, every time_eval_period_s
+            self._supply_fresh = False
+            kpa = self._supply_kpa
+            for code, limit_kpa in self._low_supply:
+                edge = self.faults.observe_time(t_ns, code, None, kpa < limit_kpa,
+                                                f"supply {kpa / _PSI_KPA:.1f} psig")
+                if edge is not None:
+                    self._edge(edge, out)
         for cd in self._chambers.values():
             # frames that arrive out of range make the source stale in the pipeline too:
             # that is SENSOR_OUT_OF_RANGE, not a silent sensor
