@@ -163,7 +163,7 @@ def test_pushrod_out_of_adjustment_raises_only_pushrod_after_two_applications(pu
         "PUSHROD_OUT_OF_ADJUSTMENT", "front_left", 1)
     final = diag.estimates()["front_left"]
     assert final["stroke_mm"] == pytest.approx(50.8, abs=1.5)
-    assert final["stroke_mm"] > final["stroke_limit_mm"] == pytest.approx(44.5)
+    assert final["stroke_mm"] > final["stroke_limit_mm"] == pytest.approx(44.45)
 
 
 def test_one_faulty_application_alone_does_not_raise_pushrod(bench):

@@ -164,7 +164,7 @@ def test_leak_keeps_full_application_below_supply(params):
 
 # ------------------------------------------------------------------------------ push rod
 def test_pushrod_out_of_adjustment_slows_the_apply(params):
-    stroke_m = 0.051  # 2 in: past the 44.5 mm Type-20 readjustment limit
+    stroke_m = 0.051  # 2 in: past the 44.45 mm (1 3/4 in) Type-20 readjustment limit
     healthy_res, healthy = run(params, "snap_100")
     faulty_res, faulty = run(params, "snap_100", FaultSpec(pushrod_contact_stroke_m=stroke_m))
     # the stroke at shoe contact is the override (and the healthy Table I value without it)

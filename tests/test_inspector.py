@@ -280,11 +280,11 @@ def test_inspector_page_shows_the_fault_of_a_replayed_log(tmp_path):
         assert stroke.startswith(f"{rep.stroke_mm:.1f} \u00b1 {rep.stroke_sigma_mm:.1f} / 44.5")
     # the stroke against its limit and the CVSA projection: the Python rule's verdict
     last = reports[-1]
-    expected = cvsa_verdict([BrakeStroke("front_left", 44.5, last.stroke_mm,
+    expected = cvsa_verdict([BrakeStroke("front_left", 44.45, last.stroke_mm,
                                          last.stroke_sigma_mm)])
     assert shown["verdict"] == "CVSA: " + expected.text()
     assert expected.out_of_service and shown["verdictClass"] == "oos"
-    assert "past limit < 1/4 in" in shown["stroke"] and "44.5 mm" in shown["stroke"]
+    assert "past limit < 1/4 in" in shown["stroke"] and "44.45 mm" in shown["stroke"]
     assert shown["cvsa"][0][4].startswith("past limit < 1/4 in") and shown["cvsa"][0][5] == "0.5"
     assert shown["plotted"] > 500, "nothing drawn on the pressure plot"
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000

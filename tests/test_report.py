@@ -103,7 +103,7 @@ def test_report_of_a_replayed_log_reads_its_diagnostics_and_agrees(tmp_path):
     assert from_log.cvsa.verdict == OUT_OF_SERVICE
     c = from_log.cvsa.chambers[0]
     assert c.state == PAST_LIMIT and c.weight == 0.5 and c.uncertain
-    assert from_log.chambers[0].type == "20" and from_log.chambers[0].stroke_limit_mm == 44.5
+    assert from_log.chambers[0].type == "20" and from_log.chambers[0].stroke_limit_mm == 44.45
     # the log's residual: a push rod out of adjustment makes the chamber lag the model
     assert from_log.traces[0].residual_rms_kpa > 20.0
 
