@@ -49,6 +49,7 @@ from airbrake_diag.diagnostics.applications import ApplicationDetector  # noqa: 
 from airbrake_diag.diagnostics.engine import ApplicationReport, Diagnostics  # noqa: E402
 from airbrake_diag.diagnostics.faults import FaultEdge  # noqa: E402
 from airbrake_diag.pipeline import Pipeline  # noqa: E402
+from airbrake_diag.records import PressureSample  # noqa: E402
 from airbrake_diag.sim.faults import FaultSpec, apply_to_params  # noqa: E402
 from airbrake_diag.sim.frames import simulate_frames  # noqa: E402
 from airbrake_diag.sim.scenarios import partial, periodic, snap_cycles  # noqa: E402
@@ -86,12 +87,14 @@ def build_cases(quick: bool) -> list[Case]:
                 Case("leak", "snap_cycles", 90.0, 3, leak_psi_min=6.0, cycles=3),
                 Case("flow", "snap_cycles", 80.0, 4, flow_scale=0.5, cycles=3)]
     seed = 100
-    # fault-free: 5 supplies x 30 seeds of a 5-application inspection sequence (~23 s each)
-    # plus periodic and partial applications: > 1 h in all
-    for _ in range(30):
+    # fault-free: 5 supplies x 40 seeds of a 5-application inspection sequence (~19 s each)
+    # plus periodic and partial applications: > 1 h in all. A reservoir that starts at
+    # 60 psig falls below the 60 psi low-air warning with the first fill (a true warning),
+    # so the 60 psig runs have a regulated supply.
+    for _ in range(40):
         for s in SUPPLIES_PSIG:
             seed += 1
-            cases.append(Case("fault_free", "snap_cycles", s, seed))
+            cases.append(Case("fault_free", "snap_cycles", s, seed, reservoir=s > 60.0))
     for k in range(12):
         seed += 1
         cases.append(Case("fault_free", "periodic", 70.0 + 10 * (k % 3), seed, reservoir=False))
@@ -166,9 +169,14 @@ def run_case(case: Case) -> dict:
     diag = Diagnostics(vehicle)
     edges: list[FaultEdge] = []
     reports: list[ApplicationReport] = []
+    min_supply_kpa = math.inf
     cpu1 = time.process_time()
     for frame in bus.frames:
-        for r in diag.consume(pipeline.step(frame)):
+        records = pipeline.step(frame)
+        for r in records:
+            if type(r) is PressureSample and r.kind == "supply":
+                min_supply_kpa = min(min_supply_kpa, r.pressure_kpa)
+        for r in diag.consume(records):
             if type(r) is FaultEdge:
                 edges.append(r)
             elif type(r) is ApplicationReport:
@@ -196,9 +204,11 @@ def run_case(case: Case) -> dict:
             "truth_apply_verdict": truth.apply_verdict if truth else None,
             "truth_release_verdict": truth.release_verdict if truth else None,
             "truth_apply_s": truth.apply_time_s if truth else None,
+            "truth_release_s": truth.release_time_s if truth else None,
             "stroke_mm": rep.stroke_mm, "fit_stroke_mm": rep.fit_stroke_mm,
             "leak_psi_min": rep.leak_psi_min, "flow_scale": rep.flow_scale})
     return {"case": asdict(case), "duration_s": duration, "cpu_sim_s": cpu_sim,
+            "min_supply_psig": min_supply_kpa / PSI_KPA,
             "cpu_diag_s": cpu_diag, "frames": len(bus.frames),
             "edges": [{"code": e.code, "raised": e.raised, "t_s": (e.t_ns - t0) * 1e-9,
                        "detail": e.detail} for e in edges],
@@ -206,6 +216,17 @@ def run_case(case: Case) -> dict:
 
 
 # ------------------------------------------------------------------ aggregation
+#: Faults that are true in a run whatever its group, from the simulator's truth: the supply
+#: went below the catalogue's thresholds (a reservoir falls with every fill).
+LOW_SUPPLY = {"LOW_SUPPLY_PRESSURE": 60.0, "LOW_SUPPLY_PRESSURE_CRITICAL": 55.0}
+
+
+def _unexpected(result: dict, code: str) -> bool:
+    """A raised ``code`` the run's truth does not explain."""
+    limit = LOW_SUPPLY.get(code)
+    return limit is None or result["min_supply_psig"] >= limit
+
+
 def _raised(result: dict, code: str) -> dict | None:
     return next((e for e in result["edges"] if e["raised"] and e["code"] == code), None)
 
@@ -225,8 +246,12 @@ def aggregate(results: list[dict]) -> dict:
     out: dict = {}
     ff = by["fault_free"]
     hours = sum(r["duration_s"] for r in ff) / 3600.0
-    alarms = Counter(e["code"] for r in ff for e in r["edges"] if e["raised"])
+    alarms = Counter(e["code"] for r in ff for e in r["edges"]
+                     if e["raised"] and _unexpected(r, e["code"]))
+    true_low = Counter(e["code"] for r in ff for e in r["edges"]
+                       if e["raised"] and not _unexpected(r, e["code"]))
     out["fault_free"] = {"runs": len(ff), "hours": hours, "alarms": dict(alarms),
+                         "true_low_supply": dict(true_low),
                          "false_alarms": sum(alarms.values()),
                          "per_hour": sum(alarms.values()) / hours if hours else math.nan}
     # stroke
@@ -243,7 +268,8 @@ def aggregate(results: list[dict]) -> dict:
         errs_final += finals
         errs_first += firsts
         other = Counter(e["code"] for r in rs for e in r["edges"]
-                        if e["raised"] and e["code"] != "PUSHROD_OUT_OF_ADJUSTMENT")
+                        if e["raised"] and e["code"] != "PUSHROD_OUT_OF_ADJUSTMENT"
+                        and _unexpected(r, e["code"]))
         rows.append({"stroke_mm": s, "runs": len(rs), "flagged": len(flagged),
                      "max_apps": max((n for n, _ in lat), default=None),
                      "max_s": max((t for _, t in lat), default=None),
@@ -266,7 +292,8 @@ def aggregate(results: list[dict]) -> dict:
             lat = [_latency(r, _raised(r, "LEAK")) for r in flagged]
             est = [r["estimates"]["leak_psi_min_at_90psi"] for r in rs]
             other = Counter(e["code"] for r in rs for e in r["edges"]
-                            if e["raised"] and e["code"] != "LEAK")
+                            if e["raised"] and e["code"] != "LEAK"
+                            and _unexpected(r, e["code"]))
             rows.append({"leak_psi_min": size, "runs": len(rs), "flagged": len(flagged),
                          "max_apps": max((n for n, _ in lat), default=None),
                          "max_s": max((t for _, t in lat), default=None),
@@ -280,7 +307,8 @@ def aggregate(results: list[dict]) -> dict:
     rows = []
     for flow in sorted({r["case"]["flow_scale"] for r in by["flow"]}):
         rs = [r for r in by["flow"] if r["case"]["flow_scale"] == flow]
-        codes = Counter(e["code"] for r in rs for e in r["edges"] if e["raised"])
+        codes = Counter(e["code"] for r in rs for e in r["edges"]
+                        if e["raised"] and _unexpected(r, e["code"]))
         lat = [_latency(r, _raised(r, "RESTRICTED_FLOW")) for r in rs
                if _raised(r, "RESTRICTED_FLOW")]
         est = [r["estimates"]["flow_scale"] for r in rs]
@@ -296,6 +324,7 @@ def aggregate(results: list[dict]) -> dict:
     out["flow"] = rows
     # timing verdicts
     agree = Counter()
+    disagreements = []
     for r in results:
         for a in r["applications"]:
             for phase in ("apply", "release"):
@@ -303,6 +332,12 @@ def aggregate(results: list[dict]) -> dict:
                 if truth is None:
                     continue
                 agree[(phase, mine == truth, truth)] += 1
+                if mine != truth:
+                    disagreements.append({"phase": phase, "measured_s": a[f"{phase}_s"],
+                                          "truth_s": a.get(f"truth_{phase}_s"),
+                                          "verdict": mine, "truth": truth,
+                                          "case": r["case"]})
+    out["timing_disagreements"] = disagreements
     out["timing"] = {f"{p}|{'agree' if ok else 'disagree'}|{t}": n
                      for (p, ok, t), n in sorted(agree.items())}
     cpu = sum(r["cpu_diag_s"] for r in results)
@@ -329,13 +364,16 @@ def render(agg: dict, meta: dict) -> str:
         f"{meta['runs']} simulated runs, {meta['log_h']:.2f} h of log in all, "
         f"{meta['wall_s']:.0f} s wall with {meta['jobs']} worker(s).",
         "",
-        "Every run: the bench vehicle (one Type-20 chamber, limit 44.5 mm); the plant is the "
+        "Every run: the bench vehicle (one Type-20 chamber, limit 44.45 mm); the plant is the "
         "thesis model with every Table I value of the valve and chamber perturbed by up to 5 % "
         "(own seed); 0.3 kPa sensor noise and the DBC's 0.1 kPa resolution; frames through "
         "`Pipeline` and `Diagnostics` as in `airbrake-diag replay`. Inspection sequences: "
         "five snap full applications held 2 s, 2 s apart, reservoir supply with the compressor "
-        "off, at 60-100 psig. Latency counts full (rapid, >= 20 psig) applications completed "
-        "when the fault was raised, and seconds from the first application.",
+        "off, at 60-100 psig (fault-free 60 psig runs regulated). Latency counts full (rapid, "
+        ">= 20 psig) applications completed when the fault was raised, and seconds from the "
+        "first application. \"Other faults\" lists raised faults the run's truth does not "
+        "explain; low-supply warnings on runs whose reservoir really fell below 60 (55) psig "
+        "are true and not listed.",
         "",
         "## Targets",
         "",
@@ -376,8 +414,10 @@ def render(agg: dict, meta: dict) -> str:
         "",
         "## Fault-free operation",
         "",
-        f"{ff['runs']} runs, {ff['hours']:.2f} h: faults raised "
-        f"{ff['alarms'] or 'none'} ({_fmt(ff['per_hour'], '.2f')} per hour).",
+        f"{ff['runs']} runs, {ff['hours']:.2f} h: false alarms "
+        f"{ff['alarms'] or 'none'} ({_fmt(ff['per_hour'], '.2f')} per hour). Low-supply "
+        f"warnings that the truth explains (a reservoir that fell below 60 or 55 psig with "
+        f"its fills; not counted as false): {ff['true_low_supply'] or 'none'}.",
         "",
         "## Push rod out of adjustment",
         "",
@@ -414,6 +454,13 @@ def render(agg: dict, meta: dict) -> str:
     for k, v in t.items():
         phase, ok, truth = k.split("|")
         lines.append(f"| {phase} | {ok} | {truth} | {v} |")
+    for d in agg["timing_disagreements"]:
+        lines.append("")
+        lines.append(f"Disagreement: {d['phase']} measured {_fmt(d['measured_s'], '.4f')} s "
+                     f"({d['verdict']}), truth {_fmt(d['truth_s'], '.4f')} s ({d['truth']}); "
+                     f"supply {d['case']['supply_psig']:g} psig, group {d['case']['group']}, "
+                     f"seed {d['case']['seed']}. The chamber is sampled at 1 kHz: a time within "
+                     f"one sample of the limit is below the measurement's resolution.")
     lines += ["", "## What the model cannot tell apart", "", meta["notes"], ""]
     return "\n".join(lines)
 

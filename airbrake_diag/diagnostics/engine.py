@@ -74,7 +74,7 @@ class DecisionConfig:
     k_sigma: float = 2.0                     # estimate beyond its limit by this many sigma
     stroke_floor_mm: float = 1.0             # decision sigma never below (model error)
     flow_floor: float = 0.03
-    leak_floor_psi_min: float = 0.5
+    leak_floor_psi_min: float = 0.2
     restricted_flow_limit: float = 0.7       # flow-area scale below this: restricted
     leak_limit_psi_min: float = 3.0          # CDL applied-leakage limit, single vehicle
     stuck_min_model_change_kpa: float = 20.0
@@ -89,7 +89,9 @@ class DecisionConfig:
 class EvidenceConfig:
     """Per-application evidence (``configs/diagnostics.toml`` [fit] and [leak])."""
 
-    fit_window_s: float = 0.4                # apply transient fitted from first movement
+    fit_window_s: float = 0.4                # apply transient fitted from first movement,
+    fit_window_max_s: float = 0.9            # longer while the rise is not over: up to 90 %
+    fit_after_rise_s: float = 0.1            # of the peak + this, within fit_window_max_s
     fit_dt_s: float = 5e-4                   # RK4 step of the fit (same result as 1e-4 s)
     fit_pre_s: float = 0.01
     fit_min_window_s: float = 0.25
@@ -549,7 +551,7 @@ class Diagnostics:
         ev = self.cfg.evidence
         t_s = sample[0]
         since = t_s - cd.app_start_ns * 1e-9
-        if cd.fit_buf is not None and since <= ev.fit_window_s:
+        if cd.fit_buf is not None and since <= ev.fit_window_max_s:
             cd.fit_buf.append(sample)
         if not applied or since < ev.hold_settle_s:
             return
@@ -572,6 +574,15 @@ class Diagnostics:
         if app.t_release_ns is not None:
             t_rel = app.t_release_ns * 1e-9
             buf = [s for s in buf if s[0] < t_rel]
+        # the window: fit_window_s, or longer until the rise is over (a long stroke or a
+        # restriction fills slowly, and the rise after shoe contact carries the stroke)
+        t0 = app.t_start_ns * 1e-9
+        rise = 0.9 * max((s[4] for s in buf), default=0.0)
+        t_risen = next((s[0] for s in buf if s[4] >= rise), None)
+        end = t0 + ev.fit_window_s
+        if t_risen is not None:
+            end = min(max(end, t_risen + ev.fit_after_rise_s), t0 + ev.fit_window_max_s)
+        buf = [s for s in buf if s[0] <= end]
         if len(buf) < 10 or buf[-1][0] - app.t_start_ns * 1e-9 < ev.fit_min_window_s:
             return None
         arr = np.array(buf)
