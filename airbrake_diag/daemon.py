@@ -811,8 +811,21 @@ class Daemon:
 
     def _diagnose(self, records: list, batch: list) -> None:
         """The diagnostics stage on one record list; its records join the batch."""
+        self._run_diagnostics(self.diagnostics.consume, records, batch)
+
+    def _diagnose_tick(self, t_ns: int, batch: list) -> None:
+        """Time-evidence faults on a quiet bus."""
+        self._run_diagnostics(self.diagnostics.tick, t_ns, batch)
+
+    def _diagnose_end(self, batch: list) -> None:
+        """Close the open applications at the stop."""
+        self._run_diagnostics(self.diagnostics.finish, self._clock_ref[0], batch)
+
+    def _run_diagnostics(self, call: Callable[[Any], list], arg: Any, batch: list) -> None:
+        """``call(arg)`` of the diagnostics; its records join the batch, are printed (fault
+        edges) and streamed. An exception is counted and reported at a bounded rate."""
         try:
-            extra = self.diagnostics.consume(records)
+            extra = call(arg)
         except Exception as exc:  # noqa: BLE001 - a diagnostics bug must not stop logging
             self.stats.diagnostics_errors += 1
             now = time.monotonic()
@@ -836,35 +849,11 @@ class Daemon:
             if self.stats.stream_errors == 1:
                 self.printer.line(f"error: alert stream: {_describe(exc)} (counted from now)")
 
-    def _diagnose_end(self, batch: list) -> None:
-        try:
-            extra = self.diagnostics.finish(self._clock_ref[0])
-        except Exception as exc:  # noqa: BLE001
-            self.stats.diagnostics_errors += 1
-            self._emit("diagnostics_error", "diagnostics", _describe(exc))
-            return
-        if extra:
-            batch.append(_DiagBatch(extra))
-            self._print_edges(extra)
-
     def _print_edges(self, records: list) -> None:
         for r in records:
             if type(r) is FaultEdge:
                 self.stats.fault_edges += 1
                 self.printer.line(edge_line(r))
-
-    def _diagnose_tick(self, t_ns: int, batch: list) -> None:
-        try:
-            extra = self.diagnostics.tick(t_ns)
-        except Exception as exc:  # noqa: BLE001
-            self.stats.diagnostics_errors += 1
-            self._emit("diagnostics_error", "diagnostics", _describe(exc))
-            return
-        if extra:
-            batch.append(_DiagBatch(extra))
-            self._print_edges(extra)
-            if self.stream is not None:
-                self._publish(extra)
 
     def _dm1_due(self, t_ns: int, batch: list) -> None:
         """DM1 due at diagnostics time ``t_ns`` (the time of the records just diagnosed, so
