@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import shutil
 import subprocess
@@ -303,3 +304,45 @@ def test_module_entry_point_error_exit_code(tmp_path):
                           capture_output=True, text=True, timeout=60, check=False)
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and "Traceback" not in done.stderr
+
+
+def test_replay_serves_the_alert_stream_and_the_inspector_page(tmp_path):
+    """``replay --serve``: while it serves (here during --linger), a real client gets the
+    stream's hello with the fault the log holds, and GET / is the inspector page."""
+    import socket
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    exe = [sys.executable, "-m", "airbrake_diag.cli.main"]
+    proc = subprocess.Popen(exe + ["replay", "replay_logs/pushrod_50mm.mcap", "--out",
+                                   str(tmp_path / "o.mcap"), "--serve", str(port), "--linger",
+                                   "20", "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    try:
+        seen = ""
+        deadline = time.monotonic() + 120
+        while "RAISED PUSHROD_OUT_OF_ADJUSTMENT" not in seen and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            seen += line
+        assert f"alert stream ws://127.0.0.1:{port}/stream" in seen
+        assert "RAISED PUSHROD_OUT_OF_ADJUSTMENT" in seen
+        time.sleep(1.0)  # the replay finishes; the hub lingers
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
+        assert "<html" in page.lower() and "front_left" in page
+        out = subprocess.run(exe + ["alerts", "--url", f"ws://127.0.0.1:{port}/stream",
+                                    "--json", "--count", "1", "--timeout", "10"],
+                             capture_output=True, text=True, timeout=60)
+        hello = json.loads(out.stdout.splitlines()[0])
+        assert hello["type"] == "hello"
+        assert [f["code"] for f in hello["active_faults"]] == ["PUSHROD_OUT_OF_ADJUSTMENT"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

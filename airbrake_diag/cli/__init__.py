@@ -267,18 +267,22 @@ __all__ = [
 ]
 
 
-# ------------------------------------------------------------------ the alert stream
+# ------------------------------------------------------------------ live sinks
 def add_serve_arguments(parser) -> None:
-    """``--serve [HOST:]PORT`` and ``--token`` for the WebSocket alert stream."""
-    group = parser.add_argument_group("alert stream (WebSocket, docs/stream.md)")
+    """``--serve [HOST:]PORT``, ``--token`` (the WebSocket alert stream and inspector page)
+    and ``--foxglove [HOST:]PORT`` (the Foxglove live view)."""
+    group = parser.add_argument_group("live views (docs/stream.md, docs/foxglove.md)")
     group.add_argument("--serve", metavar="[HOST:]PORT",
                        help="serve the alert stream (and the inspector page) on this port; "
                             "HOST defaults to 127.0.0.1, any other address needs --token")
     group.add_argument("--token", metavar="SECRET",
                        help="the token clients must present (default $AIRBRAKE_STREAM_TOKEN)")
+    group.add_argument("--foxglove", metavar="[HOST:]PORT",
+                       help="serve the Foxglove live view (foxglove-sdk; loopback only: it "
+                            "has no authentication)")
 
 
-def parse_serve(text: str) -> tuple[str, int]:
+def parse_serve(text: str, option: str = "--serve") -> tuple[str, int]:
     """``PORT`` or ``HOST:PORT`` (``[v6]:PORT``) -> (host, port)."""
     host, sep, port = text.rpartition(":")
     if not sep:
@@ -287,28 +291,70 @@ def parse_serve(text: str) -> tuple[str, int]:
     try:
         value = int(port)
     except ValueError:
-        raise AirbrakeDiagError(f"--serve {text!r}: PORT must be a number") from None
+        raise AirbrakeDiagError(f"{option} {text!r}: PORT must be a number") from None
     if not 0 <= value <= 65535:
-        raise AirbrakeDiagError(f"--serve {text!r}: PORT must be 0..65535")
+        raise AirbrakeDiagError(f"{option} {text!r}: PORT must be 0..65535")
     return host, value
 
 
-def start_stream(args, vehicle):
-    """The started :class:`~airbrake_diag.stream.StreamHub` of ``--serve``, or None."""
+@dataclass
+class LiveSinks:
+    """The started live views of ``--serve`` / ``--foxglove``: ``sink`` takes every record
+    list (``publish_many``), or is None when neither was asked for."""
+
+    sink: object | None
+    started: list
+    urls: list[str]
+
+    def stop(self) -> None:
+        for s in self.started:
+            s.stop()
+
+
+def start_sinks(args, vehicle) -> LiveSinks:
+    """Start what ``--serve`` and ``--foxglove`` ask for (clear errors if they cannot)."""
     import os
 
-    if getattr(args, "serve", None) is None:
-        if getattr(args, "token", None):
-            raise AirbrakeDiagError("--token applies to --serve only")
-        return None
     from airbrake_diag.errors import ConfigError
-    from airbrake_diag.stream import StreamError, StreamHub
 
-    host, port = parse_serve(args.serve)
-    token = args.token or os.environ.get("AIRBRAKE_STREAM_TOKEN") or None
+    if getattr(args, "serve", None) is None and getattr(args, "token", None):
+        raise AirbrakeDiagError("--token applies to --serve only")
+    started: list = []
+    urls: list[str] = []
     try:
-        hub = StreamHub(host, port, token=token, vehicle=vehicle)
-        hub.start()
-    except (ConfigError, StreamError, OSError) as exc:
-        raise AirbrakeDiagError(f"alert stream: {exc}") from exc
-    return hub
+        if getattr(args, "serve", None) is not None:
+            from airbrake_diag.stream import StreamError, StreamHub
+
+            host, port = parse_serve(args.serve)
+            token = args.token or os.environ.get("AIRBRAKE_STREAM_TOKEN") or None
+            try:
+                hub = StreamHub(host, port, token=token, vehicle=vehicle)
+                hub.start()
+            except (ConfigError, StreamError, OSError) as exc:
+                raise AirbrakeDiagError(f"alert stream: {exc}") from exc
+            started.append(hub)
+            page = hub.url.replace("ws://", "http://").rsplit("/", 1)[0] + "/"
+            urls.append(f"alert stream {hub.url}, inspector page {page}")
+        if getattr(args, "foxglove", None) is not None:
+            from airbrake_diag.foxglove_live import FoxgloveLive
+            from airbrake_diag.stream import StreamError
+
+            host, port = parse_serve(args.foxglove, "--foxglove")
+            try:
+                live = FoxgloveLive(host, port, vehicle=vehicle)
+                live.start()
+            except (ConfigError, StreamError, OSError) as exc:
+                raise AirbrakeDiagError(f"foxglove: {exc}") from exc
+            started.append(live)
+            urls.append(f"Foxglove live view {live.url}")
+    except BaseException:
+        for s in started:
+            s.stop()
+        raise
+    if not started:
+        return LiveSinks(None, [], [])
+    if len(started) == 1:
+        return LiveSinks(started[0], started, urls)
+    from airbrake_diag.foxglove_live import FanOut
+
+    return LiveSinks(FanOut(*started), started, urls)

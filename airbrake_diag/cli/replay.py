@@ -11,7 +11,7 @@ import argparse
 import sys
 import time
 
-from airbrake_diag.cli import add_serve_arguments, start_stream
+from airbrake_diag.cli import add_serve_arguments, start_sinks
 from airbrake_diag.errors import AirbrakeDiagError
 
 #: The progress bar is redrawn at most this often [s].
@@ -45,7 +45,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         help="do not print fault edges as they happen")
     add_serve_arguments(parser)
     parser.add_argument("--linger", metavar="S", type=float, default=0.0,
-                        help="with --serve: keep serving this long after the last frame "
+                        help="with --serve/--foxglove: keep serving this long after the "
+                             "last frame "
                              "(default 0; Ctrl-C ends it early)")
     progress = parser.add_mutually_exclusive_group()
     progress.add_argument("--progress", action="store_true", dest="force_progress",
@@ -128,17 +129,19 @@ def run(args: argparse.Namespace) -> int:
     if args.summary is not None and args.no_diagnostics:
         raise AirbrakeDiagError("--summary needs the diagnostics stage (drop --no-diagnostics)")
     printer = None if args.quiet_faults else EdgePrinter(sys.stdout, bar)
-    hub = start_stream(args, vehicle or _vehicle_of(args.input))
-    if hub is not None:
-        print(f"alert stream on {hub.url}", flush=True)
+    live = (start_sinks(args, vehicle or _vehicle_of(args.input))
+            if args.serve is not None or args.foxglove is not None else start_sinks(args, None))
+    for url in live.urls:
+        print(url, flush=True)
     try:
         summary, source, used = replay_file(args.input, args.out, vehicle,
                                             realtime=args.realtime, bus=bus, progress=bar,
                                             software_version=__version__,
                                             diagnostics=not args.no_diagnostics,
                                             on_diagnostics=printer,
-                                            on_records=hub.publish_many if hub else None)
-        if hub is not None and args.linger > 0:
+                                            on_records=(live.sink.publish_many
+                                                        if live.sink else None))
+        if live.sink is not None and args.linger > 0:
             try:
                 time.sleep(args.linger)
             except KeyboardInterrupt:
@@ -151,8 +154,7 @@ def run(args: argparse.Namespace) -> int:
             bar.end()
         if bus is not None:
             bus.shutdown()
-        if hub is not None:
-            hub.stop()
+        live.stop()
     stats = source.candump_stats
     if stats is not None and stats.skipped:
         print(f"airbrake-diag replay: {args.input}: {stats.summary()}", file=sys.stderr)

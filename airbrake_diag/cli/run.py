@@ -19,7 +19,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from airbrake_diag import __version__
-from airbrake_diag.cli import add_serve_arguments, positive_float, start_stream
+from airbrake_diag.cli import add_serve_arguments, positive_float, start_sinks
 from airbrake_diag.daemon import SUPPORTED_INTERFACES, Daemon
 from airbrake_diag.errors import AirbrakeDiagError
 from airbrake_diag.vehicle import DEFAULT_VEHICLE, load_vehicle
@@ -109,11 +109,12 @@ def run(args: argparse.Namespace) -> int:
     switch_interval_s = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     events = None if args.quiet else sys.stderr
-    hub = start_stream(args, vehicle)
+    live = start_sinks(args, vehicle)
     daemon = Daemon(vehicle, open_log, events=events, diagnostics=not args.no_diagnostics,
-                    stream=hub)
-    if hub is not None and not args.quiet:
-        print(f"airbrake-diag run: alert stream on {hub.url}", file=sys.stderr, flush=True)
+                    stream=live.sink)
+    if not args.quiet:
+        for url in live.urls:
+            print(f"airbrake-diag run: {url}", file=sys.stderr, flush=True)
     previous = {}
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -140,8 +141,7 @@ def run(args: argparse.Namespace) -> int:
         sys.setswitchinterval(switch_interval_s)
         if (daemon.finished or not daemon.started) and not stream.closed:
             stream.close()  # McapLog.close() may have closed it already
-        if hub is not None:
-            hub.stop()
+        live.stop()
     elapsed_s = time.monotonic() - t0
     for line in summary_lines(daemon, path, elapsed_s):
         print(line)
