@@ -540,6 +540,7 @@ class McapLog:
         self._w = _ChunkWriter(
             stream, f"airbrake-diag {software_version}; mcap-python {mcap.__version__}",
             compression, chunk_bytes)
+        self._add = self._w.add  # the hot paths queue messages through it
         self._schema_ids: dict[str, int] = {}
         self._topics: dict[int, str] = {}
         self._by_topic: dict[str, int] = {}
@@ -667,8 +668,8 @@ class McapLog:
             self._t_text = b"%d" % t
         key = (frame.arbitration_id, len(data), frame.channel, frame.is_extended)
         around = self._frame_text.get(key) or self._frame_around(key)
-        self._w.add(self._frames, t, b"".join((b'{"t_ns":', self._t_text, around[0],
-                                               _hexlify(data), around[1])))
+        self._add(self._frames, t, b"".join((b'{"t_ns":', self._t_text, around[0],
+                                             _hexlify(data), around[1])))
 
     def _frame_around(self, key: tuple) -> tuple[bytes, bytes]:
         """What a frame's message prints around its time and data: the ``_FRAME_EXT`` or
@@ -703,7 +704,7 @@ class McapLog:
         else:
             data = json_object((("t_ns", s.t_ns), ("source_address", s.source_address),
                              ("pedal_force_n", f), ("plunger_mm", x), ("counter", c)))
-        self._w.add(self._treadle, s.t_ns, data)
+        self._add(self._treadle, s.t_ns, data)
 
     def _write_pressure(self, s: PressureSample) -> None:
         p, c = s.pressure_kpa, s.counter
@@ -716,7 +717,7 @@ class McapLog:
             else:
                 data = json_object((("t_ns", s.t_ns), ("source_address", s.source_address),
                                  ("pressure_kpa", p), ("counter", c)))
-            self._w.add(self._supply, s.t_ns, data)
+            self._add(self._supply, s.t_ns, data)
             return
         cid = self._chamber_sig.get(s.chamber_id)
         if cid is None:
@@ -731,7 +732,7 @@ class McapLog:
             data = json_object((("t_ns", s.t_ns), ("chamber_id", s.chamber_id),
                              ("source_address", s.source_address), ("pressure_kpa", p),
                              ("counter", c)))
-        self._w.add(cid, s.t_ns, data)
+        self._add(cid, s.t_ns, data)
 
     def _write_estimate(self, e: ChamberEstimate) -> None:
         cid = self._chamber_est.get(e.chamber_id)
@@ -754,7 +755,7 @@ class McapLog:
                 ("predicted_kpa", p), ("residual_kpa", r), ("pushrod_mm", x),
                 ("valve_phase", e.valve_phase), ("chamber_phase", e.chamber_phase),
                 ("supply_kpa", s), ("resynced", bool(e.resynced))))
-        self._w.add(cid, e.t_ns, data)
+        self._add(cid, e.t_ns, data)
 
     def _write_event(self, ev: HealthEvent) -> None:
         t = ev.t_ns
