@@ -376,12 +376,12 @@ def test_fast_and_general_encodings_agree(vehicle):
 def _encode(log: McapLog, record) -> bytes:
     """The bytes McapLog writes for one record (captured at its writer)."""
     captured = []
-    inner = log._w.add
-    log._w.add = lambda cid, t, data: captured.append(data)
+    inner = log._add
+    log._add = lambda cid, t, data: captured.append(data)
     try:
         log.write_records([record])
     finally:
-        log._w.add = inner
+        log._add = inner
     return captured[0]
 
 
