@@ -35,19 +35,16 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY airbrake_diag ./airbrake_diag
 COPY configs ./configs
-# Install, put the configs where an operator looks for them, and compile the model's numba
-# kernels once into NUMBA_CACHE_DIR (about 4 s saved per start; a host with another CPU
-# recompiles into the same writable cache).
+# Install, put the configs where an operator looks for them, and compile the numba kernels
+# (model, EKF, MCAP chunks: daemon.warm_up) once into NUMBA_CACHE_DIR (about 15 s saved per
+# start; a host with another CPU recompiles into the same writable cache).
 RUN pip install . \
  && mkdir -p /etc/airbrake-diag /var/lib/airbrake-diag "$NUMBA_CACHE_DIR" \
  && cp configs/* /etc/airbrake-diag/ \
  && cd / && rm -rf /src \
  && python -c "from airbrake_diag.vehicle import load_vehicle; \
-from airbrake_diag.pipeline import Pipeline; \
-from airbrake_diag.sim.frames import simulate_frames; \
-from airbrake_diag.sim.scenarios import build_scenario; \
-v = load_vehicle('/etc/airbrake-diag/vehicle_bench.toml'); \
-Pipeline(v).run(simulate_frames(v, build_scenario('apply_60', v.model, 100.0)).frames)" \
+from airbrake_diag.daemon import warm_up; \
+warm_up(load_vehicle('/etc/airbrake-diag/vehicle_bench.toml'))" \
  && chown -R airbrake:airbrake /var/lib/airbrake-diag /var/cache/airbrake-diag
 
 USER 10001:10001

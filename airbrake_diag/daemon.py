@@ -97,7 +97,7 @@ MAX_BATCH_FRAMES = 512
 #: Record batches (one per pipeline batch, up to MAX_BATCH_FRAMES frames) the diagnostics
 #: thread may lag behind before the pipeline skips diagnosing a batch (counted as
 #: diagnostics_dropped; everything is still logged).
-DIAG_QUEUE_BATCHES = 4096
+DIAG_QUEUE_BATCHES = 1 << 16   # >= 20 s of frames even at one frame per batch
 #: Batches the writer may lag behind before the pipeline waits for it.
 WRITER_QUEUE_BATCHES = 256
 #: Latencies kept for percentiles: the most recent this many frames.
@@ -240,12 +240,13 @@ def message_to_frame(msg: Any, default_channel: str) -> RawFrame:
                     default_channel if channel is None or channel == "" else str(channel))
 
 
-def warm_up(vehicle: VehicleConfig, samples: int = 40) -> None:
-    """Run a throwaway pipeline over ``samples`` ms of synthetic frames (rest, then a full
-    application): numba loads, or on a new CPU compiles, the model's kernels now rather than
-    at the first frame from the bus, which would otherwise wait behind them (seconds when
-    nothing is cached)."""
+def warm_up(vehicle: VehicleConfig, samples: int = 40, with_diagnostics: bool = True) -> None:
+    """Run a throwaway pipeline (and diagnostics: the EKF's kernels) over ``samples`` ms of
+    synthetic frames (rest, then a full application), and load the MCAP chunk code: numba
+    loads, or on a new CPU compiles, the kernels now rather than at the first frame from the
+    bus, which would otherwise wait behind them (seconds when nothing is cached)."""
     pipeline = Pipeline(vehicle)
+    diagnostics = Diagnostics(vehicle) if with_diagnostics else None
     codec = pipeline.codec
     supply_kpa = 0.5 * sum(vehicle.timing.out_of_range_kpa)
     for i in range(samples):
@@ -258,7 +259,12 @@ def warm_up(vehicle: VehicleConfig, samples: int = 40) -> None:
         frames += [codec.encode_chamber(0.0, i % 251, c.source_address)
                    for c in vehicle.chambers]
         for k, (arbitration_id, data) in enumerate(frames):
-            pipeline.step(RawFrame(t_ns + 10_000 * k, arbitration_id, data))
+            records = pipeline.step(RawFrame(t_ns + 10_000 * k, arbitration_id, data))
+            if diagnostics is not None:
+                diagnostics.consume(records)
+    from airbrake_diag.io import mcap_chunks
+
+    mcap_chunks.warm_up()   # the MCAP writer's and reader's compiled chunk code
 
 
 def backoff_delay_s(previous_s: float | None, initial_s: float, max_s: float) -> float:
@@ -475,7 +481,7 @@ class Daemon:
         if self._started:
             raise RuntimeError("the daemon was already started")
         self._started = True
-        warm_up(self.vehicle)
+        warm_up(self.vehicle, with_diagnostics=self.diagnostics is not None)
         threads = [("airbrake-writer", self._writer_loop),
                    ("airbrake-pipeline", self._pipeline_loop),
                    *([("airbrake-diag", self._diagnostics_loop)]
