@@ -84,7 +84,9 @@ from airbrake_diag.pipeline import Pipeline
 from airbrake_diag.records import RawFrame
 from airbrake_diag.replay import open_frames, replay_file
 from airbrake_diag.sim.frames import simulate_frames
-from airbrake_diag.sim.scenarios import InputSeries, periodic
+from airbrake_diag.sim.faults import FaultSpec, apply_to_params
+from airbrake_diag.sim.scenarios import InputSeries, periodic, snap_cycles
+from airbrake_diag.sim.sensors import SensorSpec
 from airbrake_diag.vehicle import VehicleConfig, load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -100,6 +102,11 @@ from benchcore import (  # noqa: E402 - the benchmarks folder is not a package
 
 #: Target: seconds of log replayed per second of CPU, end to end.
 TARGET_REALTIME_X = 20.0
+#: Target with the diagnostics stage (EKF, applications, fault logic), per chamber at 1 kHz.
+TARGET_DIAG_REALTIME_X = 10.0
+#: The inspection log for the diagnostics rows: snap applications with a push rod out of
+#: adjustment, so that every application is fitted and the fault is raised.
+INSPECTION_STROKE_M = 0.0508
 DEFAULT_SECONDS = 15.0
 DEFAULT_REPEATS = 5
 #: Input sample rate of the simulated log [Hz] (one frame of each signal kind per sample).
@@ -139,6 +146,19 @@ def build_frames(vehicle: VehicleConfig, seconds: float) -> tuple[list[RawFrame]
     return [dataclasses.replace(f, channel=CHANNEL) for f in sim.frames], inputs
 
 
+def build_inspection_frames(vehicle: VehicleConfig, seconds: float) -> list[RawFrame]:
+    """Snap full applications (``snap_cycles`` at 100 psig, one per 4 s, as many as fit in
+    ``seconds``) on a plant with its push rod out of adjustment, 0.3 kPa sensor noise: the
+    diagnostics stage fits every application and raises PUSHROD_OUT_OF_ADJUSTMENT."""
+    chamber = vehicle.chambers[0]
+    plant = apply_to_params(vehicle.model_for(chamber),
+                            FaultSpec(pushrod_contact_stroke_m=INSPECTION_STROKE_M))
+    inputs = snap_cycles(vehicle.model, 100.0, RATE_HZ, cycles=max(1, int(seconds // 4.0)))
+    sim = simulate_frames(vehicle, inputs, {chamber.id: plant}, SensorSpec(noise_std=0.3),
+                          seed=1)
+    return [dataclasses.replace(f, channel=CHANNEL) for f in sim.frames]
+
+
 def write_inputs(vehicle: VehicleConfig, frames: list[RawFrame], directory: Path,
                  with_records: bool = True) -> dict[str, Path]:
     """The frames as an MCAP log (with the records of a pipeline run, as the daemon records,
@@ -170,18 +190,21 @@ class _MarkClock:
         return w
 
 
-def replay_once(in_path: Path, out_path: Path) -> dict[str, Any]:
-    """One end-to-end ``replay_file`` (as the CLI: no vehicle given); its CPU and wall time
-    split into the frame loop and the rest, and what it wrote."""
+def replay_once(in_path: Path, out_path: Path, diagnostics: bool = False) -> dict[str, Any]:
+    """One end-to-end ``replay_file`` (as the CLI: no vehicle given; with ``diagnostics`` as
+    the CLI's default); its CPU and wall time split into the frame loop and the rest, and
+    what it wrote."""
     clock = _MarkClock()
     gc.collect()
     c0, w0 = time.process_time(), time.perf_counter()
-    summary, _source, _vehicle = replay_file(in_path, out_path, clock=clock)
+    summary, _source, _vehicle = replay_file(in_path, out_path, clock=clock,
+                                             diagnostics=diagnostics)
     c1, w1 = time.process_time(), time.perf_counter()
     (lc0, lw0), (lc1, lw1) = clock.marks[0], clock.marks[-1]
     return {"cpu_s": c1 - c0, "wall_s": w1 - w0, "loop_cpu_s": lc1 - lc0,
             "loop_wall_s": lw1 - lw0, "frames": summary.frames,
-            "duration_s": summary.duration_s, "records": summary.records}
+            "duration_s": summary.duration_s, "records": summary.records,
+            "faults": [f["code"] for f in (summary.diagnostics or {}).get("faults", [])]}
 
 
 def read_only(path: Path) -> int:
@@ -333,6 +356,12 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
             d = Path(tmp)
             paths = write_inputs(vehicle, frames, d, with_records=not args.input_frames_only)
             sizes = {k: p.stat().st_size for k, p in paths.items()}
+            insp_frames = build_inspection_frames(vehicle, args.seconds)
+            insp_dir = d / "inspection"
+            insp_dir.mkdir()
+            insp_path = write_inputs(vehicle, insp_frames, insp_dir,
+                                     with_records=not args.input_frames_only)["mcap"]
+            insp_log_s = (insp_frames[-1].t_ns - insp_frames[0].t_ns) * 1e-9
             report["log"] = {"inputs": inputs.name, "frames": n, "log_s": log_s,
                              "frames_per_log_s": fps_log, "input_bytes": sizes,
                              "input_mcap_records": not args.input_frames_only,
@@ -360,6 +389,8 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
             for kind in FORMATS:
                 replay_once(paths[kind], d / f"warm-{kind}.mcap")
                 read_only(paths[kind])
+            replay_once(paths["mcap"], d / "warm-diag.mcap", diagnostics=True)
+            replay_once(insp_path, d / "warm-insp.mcap", diagnostics=True)
             decode_only(vehicle, frames)
             write_only(vehicle, frames, records, d / "warm-write.mcap")
             warm_s = time.perf_counter() - t0
@@ -372,8 +403,15 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
             loop = {k: Timing() for k in FORMATS}
             read = {k: Timing() for k in FORMATS}
             step_t, ref_t, decode_t, write_t = Timing(), Timing(), Timing(), Timing()
+            diag_periodic, diag_insp = Timing(), Timing()
             outputs: dict[str, dict[str, Any]] = {}
             for r in range(repeats):
+                res = replay_once(paths["mcap"], d / "out-diag.mcap", diagnostics=True)
+                diag_periodic.add(res["cpu_s"], res["wall_s"])
+                res = replay_once(insp_path, d / "out-insp.mcap", diagnostics=True)
+                diag_insp.add(res["cpu_s"], res["wall_s"])
+                if r == 0:
+                    outputs["inspection"] = res
                 for kind in FORMATS:
                     res = replay_once(paths[kind], d / f"out-{kind}.mcap")
                     e2e[kind].add(res["cpu_s"], res["wall_s"])
@@ -454,6 +492,29 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
         out(f"  share: of that format's end to end CPU time; x budget: CPU per second of log / "
             f"{1e3 * budget_s:.0f} ms (1 s of log / {TARGET_REALTIME_X:g})")
 
+        # ------------------------------------------------------------ with diagnostics
+        out(f"\nReplay with the diagnostics stage (EKF, applications, fault logic; MCAP in, "
+            f"MCAP out), one chamber at 1 kHz; target >= {TARGET_DIAG_REALTIME_X:g}x")
+        no_diag = e2e["mcap"]
+        diag_rows = {}
+        for key, label, t, secs in (
+                ("diag_periodic", f"the same log ({inputs.name})", diag_periodic, log_s),
+                ("diag_inspection", f"inspection log: {len(insp_frames)} frames, "
+                 f"{insp_log_s:.1f} s, snap applications, push rod 50.8 mm", diag_insp,
+                 insp_log_s)):
+            x = secs / t.cpu if t.cpu > 0 else math.inf
+            diag_rows[key] = {"label": label, "cpu_s": t.cpu, "wall_s": t.wall,
+                              "log_s": secs, "realtime_x": x,
+                              "wall_realtime_x": secs / t.wall if t.wall > 0 else math.inf}
+            out(f"  {label}: {1e3 * t.cpu / secs:.1f} ms CPU per s of log, {x:.1f}x real time "
+                f"(wall {secs / t.wall:.1f}x)  {_verdict(x >= TARGET_DIAG_REALTIME_X)}")
+        ratio = diag_periodic.cpu / no_diag.cpu if no_diag.cpu > 0 else math.inf
+        out(f"  the diagnostics stage costs {ratio:.2f}x the replay without it on the same log "
+            f"(measured in this run); faults found in the inspection log: "
+            f"{', '.join(outputs['inspection']['faults']) or 'none'}")
+        diag_rows["diag_vs_plain_x"] = ratio
+        report["diagnostics"] = diag_rows
+
         out("\nOutput logs")
         for kind in FORMATS:
             c = report["output_check"][kind]
@@ -491,6 +552,8 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
         report["step_vs_reference_x"] = speedup
         out(f"  Pipeline.step with its steady-state shortcut: {speedup:.2f}x the speed of "
             f"step_reference (the same records; tests/test_pipeline_fastpath.py)")
+        for key in ("diag_periodic", "diag_inspection"):
+            verdicts[key] = diag_rows[key]["realtime_x"] >= TARGET_DIAG_REALTIME_X
         report["verdicts"] = verdicts
         load1 = loadavg()
         report["meta"]["loadavg_at_end"] = load1
