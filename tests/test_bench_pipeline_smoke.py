@@ -101,7 +101,12 @@ def test_replay_bench_main_quick(bench_replay, tmp_path, capsys):
             row = data["stages"][f"{stage}_{kind}"]
             assert row["us_per_frame"] > 0 and row["x_budget"] > 0
     assert data["output_check"]["same_records_both_formats"]
-    assert set(data["verdicts"]) == set(bench_replay.FORMATS)
+    assert set(data["verdicts"]) == {*bench_replay.FORMATS, "diag_periodic", "diag_inspection"}
+    for key in ("diag_periodic", "diag_inspection"):
+        row = data["diagnostics"][key]
+        assert row["cpu_s"] > 0 and row["log_s"] > 0 and row["realtime_x"] > 0
+    # the diagnostics stage costs something on top of the plain replay of the same log
+    assert data["diagnostics"]["diag_vs_plain_x"] > 1.0
     assert len(data["profile"]) == 5
     assert data["step_vs_reference_x"] > 0
     assert data["meta"]["loadavg_at_start"] is not None
