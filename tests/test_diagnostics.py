@@ -415,3 +415,19 @@ def test_two_runs_are_identical(bench):
     d2, out2 = diagnose(bench, frames)
     assert out1 == out2
     assert json.dumps(d1.summary()) == json.dumps(d2.summary())
+
+
+def test_a_biased_sensor_is_a_model_mismatch_and_a_healthy_one_is_not(bench):
+    """MODEL_MISMATCH: a chamber sensor that reads 40 kPa on a released brake (a drifted
+    offset, still in range and still noisy, so neither out of range nor stuck) leaves
+    innovations the parameters cannot explain: raised after its 5 s debounce. The same
+    released brake with a healthy sensor raises nothing."""
+    inputs = constant_inputs(bench, 100.0, 9.0)
+    diag, _ = diagnose(bench, simulate(bench, inputs, sensor=SensorSpec(noise_std=0.3,
+                                                                       bias=40.0)).frames)
+    assert codes(diag) == [("MODEL_MISMATCH", "front_left", True)]
+    edge = diag.edges[0]
+    check_edge_against_catalogue(edge)
+    assert 5.0 <= (edge.t_ns - diag.t0_ns) * 1e-9 < 8.0
+    healthy, _ = diagnose(bench, simulate(bench, inputs).frames)
+    assert codes(healthy) == []

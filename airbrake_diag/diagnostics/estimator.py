@@ -42,6 +42,10 @@ class EstimatorConfig:
     """Noise model and priors ([estimator] of ``configs/diagnostics.toml``)."""
 
     measurement_sigma_kpa: float = 0.5
+    #: model error of the pressure samples as a fraction of the measured gauge pressure: a
+    #: valve whose Table I values differ by 5 % holds a partial application up to ~7 % away
+    #: from the model's (4.15) balance (measured, docs/estimation.md); 0 = sensor noise only
+    model_error_rel: float = 0.0
     air_content_q_rel_per_sqrt_s: float = 0.05
     air_content_q_floor: float = 0.002
     leak_q_psi_min_per_sqrt_s: float = 0.02
@@ -195,6 +199,8 @@ class ChamberEstimator:
             self._pend_in[:rest] = self._pend_in[n_use:n_all]
         self._n_pend = rest
         self._t_s = self._t_next
+        rel = c.model_error_rel * max(measured_kpa, 0.0)
+        f.R[0, 0] = c.measurement_sigma_kpa ** 2 + rel * rel
         f.update(np.array([[measured_kpa]]), self._hjac, self._hx)
         self._project()
         x = f.x[:, 0]
