@@ -468,18 +468,28 @@ def render(agg: dict, meta: dict) -> str:
 NOTES = """\
 - A leak with a regulated (bench) supply: the valve makes up what leaks and the chamber
   pressure stays at the (4.15) balance within a few Pa, so neither the residual nor the EKF
-  sees it (table: regulated rows; `leak_observable` false). Only the reservoir's fall during a
+  sees it (table: regulated rows, `leak observable` 0). Only the reservoir's fall during a
   held application shows a leak; the diagnostics report the leak as not observable rather
   than as zero.
-- A small leak against a restriction: with a reservoir supply they are told apart, because a
-  restriction slows the apply transient (the fit's flow scale, and SLOW_APPLY below ~0.55)
-  without any reservoir fall in the hold, and a leak does the opposite (table rows: LEAK never
-  raised on a restriction; RESTRICTED_FLOW never on a leak). With a regulated supply a leak
-  is invisible, so it cannot be confused with anything: it is missed.
+- A leak against a restriction: with a reservoir supply they are told apart, because a
+  restriction slows the apply transient (the fit's flow scale, and SLOW_APPLY) without any
+  reservoir fall in the hold, and a leak does the opposite: in these runs LEAK was never
+  raised on a restriction and RESTRICTED_FLOW never on a leak (the tables' other-fault
+  columns). With a regulated supply a leak is invisible, so it is missed, not confused.
+- A long push rod against a restriction: both slow the apply (SLOW_APPLY is raised with
+  strokes from ~47 mm, rightly: FMVSS 121 timing fails); the transient fit separates them
+  (push-rod rows raise no RESTRICTED_FLOW, restriction rows no PUSHROD_OUT_OF_ADJUSTMENT).
 - Stroke against flow scale are separated by the transient fit (docs/estimation.md); with
   every Table I value perturbed by 5 % the flow scale absorbs most of the perturbation
-  (estimates 0.9-1.1 on healthy valves), which is why RESTRICTED_FLOW is only raised below
-  0.7 (with 2 sigma).
+  (estimates 0.9-1.1 on healthy valves), which is why RESTRICTED_FLOW needs the estimate
+  below 0.7 by 2 sigma: a 0.65 restriction is flagged late or not at all, 0.8 never.
+- Strokes between the limit and 1/4 in past it (44.5-50.8 mm) are flagged only when the
+  estimate is 2 sigma past the limit (47.6 mm: most runs, within 4 applications): an
+  out-of-adjustment brake within the estimator's uncertainty of the limit is reported with
+  its estimate, not as a fault.
+- FMVSS 121 timing: the verdicts that differ from the truth are applications whose true
+  apply time is within 2 ms of the 0.45 s limit: at 1 kHz sampling with 0.3 kPa noise that
+  is below the measurement's resolution (listed above).
 """
 
 
@@ -491,7 +501,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="markdown table to write (default docs/detection.md; with --quick "
                          "nothing is written unless --out is given)")
     ap.add_argument("--json", metavar="FILE", help="also save every run's result")
+    ap.add_argument("--from-json", metavar="FILE",
+                    help="re-render the table from a --json file of an earlier run (no runs)")
     args = ap.parse_args(argv)
+    if args.from_json:
+        saved = json.loads(Path(args.from_json).read_text())
+        text = render(aggregate(saved["results"]), saved["meta"] | {"notes": NOTES})
+        Path(args.out).write_text(text + "\n")
+        print(text)
+        return 0
     cases = build_cases(args.quick)
     t0 = time.monotonic()
     results = []
@@ -520,8 +538,8 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.out).write_text(text + "\n")
         print(f"\nwrote {args.out}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"aggregate": agg, "results": results},
-                                              indent=1, default=str))
+        Path(args.json).write_text(json.dumps({"aggregate": agg, "results": results,
+                                               "meta": meta}, indent=1, default=str))
     return 0
 
 
