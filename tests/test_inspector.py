@@ -302,3 +302,64 @@ def test_inspector_page_without_the_token_is_refused():
         assert err.value.code == 401
     finally:
         hub.stop()
+
+
+def test_inspector_page_of_the_live_daemon_fed_by_a_replay(tmp_path):
+    """The same page served by the live daemon: ``Daemon(stream=hub)`` on python-can's
+    virtual bus, the pushrod log played onto the bus (as canplayer would), Chromium on the
+    daemon's page shows the fault and the three applications as the daemon finds them."""
+    import dataclasses
+
+    import can
+
+    from airbrake_diag import __version__
+    from airbrake_diag.daemon import Daemon
+    from airbrake_diag.io.mcap_log import McapLog
+    from airbrake_diag.replay import play_to_bus
+
+    chromium_binary()
+    source = open_frames(LOG)
+    vehicle, _ = vehicle_from_metadata(source.metadata, str(LOG))
+    channel = f"inspector-{os.getpid()}"
+    vehicle = dataclasses.replace(vehicle, bus=dataclasses.replace(
+        vehicle.bus, interface="virtual", channel=channel))
+    token = secrets.token_urlsafe(16)
+    hub = StreamHub("127.0.0.1", 0, token=token, vehicle=vehicle)
+    hub.start()
+    stream = open(tmp_path / "daemon.mcap", "wb")  # noqa: SIM115 - the writer closes it
+    daemon = Daemon(vehicle, lambda: McapLog(stream, vehicle, software_version=__version__),
+                    events=None, stream=hub)
+    browser = DevTools()
+    try:
+        daemon.start()
+        deadline = time.monotonic() + 30
+        while not daemon.bus_open and time.monotonic() < deadline:
+            time.sleep(0.02)
+        browser.open(f"http://127.0.0.1:{hub.port}/?token={token}")
+        browser.wait_for("document.getElementById('status').textContent === 'live'", 20,
+                         "a live connection to the daemon's stream")
+        sender = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        try:
+            # paced at SPEED x real time (the bus is not a firehose)
+            play_to_bus(source.frames, sender, realtime=True,
+                        clock=lambda: time.monotonic() * SPEED,
+                        sleep=lambda s: time.sleep(s / SPEED))
+        finally:
+            sender.shutdown()
+        browser.wait_for(
+            "document.querySelectorAll('#applications tr.application').length === 3 && "
+            "document.getElementById('active-faults').textContent"
+            ".includes('PUSHROD_OUT_OF_ADJUSTMENT')", 60,
+            "the daemon's fault and three applications")
+        fault = browser.evaluate("Array.from(document.querySelector('#active-faults tr.fault')"
+                                 ".cells).map(c => c.textContent)")
+    finally:
+        browser.close()
+        daemon.request_stop("test finished")
+        daemon.join(30)
+        if not stream.closed:
+            stream.close()
+        hub.stop()
+    assert fault[0] == "PUSHROD_OUT_OF_ADJUSTMENT" and fault[1] == "front_left"
+    assert daemon.stats.frames_dropped == 0 and daemon.stats.stream_errors == 0
+    assert [e.code for e in daemon.diagnostics.edges] == ["PUSHROD_OUT_OF_ADJUSTMENT"]
