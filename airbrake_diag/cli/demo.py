@@ -32,6 +32,8 @@ DEMO_LOGS = (
                           "snap applications"),
 )
 GAP_S = 0.5
+#: ``--fast`` plays the logs this many times faster than real time.
+FAST_SPEED = 5.0
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -46,7 +48,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--logs-dir", metavar="DIR", default=str(REPO_LOGS),
                         help="where the recorded logs are (default: the repository's replay_logs)")
     parser.add_argument("--fast", action="store_true",
-                        help="play the logs as fast as possible instead of in real time")
+                        help=f"play the logs at {FAST_SPEED:g}x real time instead of real time "
+                             f"(still paced: an unpaced firehose only measures the queue)")
     parser.add_argument("--no-plots", action="store_true", help="skip the simulator plot")
     parser.set_defaults(func=run)
 
@@ -103,14 +106,18 @@ def run(args: argparse.Namespace) -> int:
         # does not become timing error of the model's inputs.
         sender = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
         next_start_ns = None
+        speed = FAST_SPEED if args.fast else 1.0
         try:
             for path, text in logs:
                 frames = list(open_frames(path).frames)
                 shift = 0 if next_start_ns is None else next_start_ns - frames[0].t_ns
                 frames = [dataclasses.replace(f, t_ns=f.t_ns + shift) for f in frames]
                 print(f"\nplaying {path.name} ({text}) onto the bus"
-                      f"{'' if args.fast else ' in real time'} ...", flush=True)
-                n = play_to_bus(frames, sender, realtime=not args.fast)
+                      f"{f' at {speed:g}x real time' if args.fast else ' in real time'} ...",
+                      flush=True)
+                n = play_to_bus(frames, sender, realtime=True,
+                                clock=lambda: time.monotonic() * speed,
+                                sleep=lambda s: time.sleep(s / speed))
                 windows.append((path.name, frames[0].t_ns * 1e-9, frames[-1].t_ns * 1e-9))
                 next_start_ns = frames[-1].t_ns + int(GAP_S * 1e9)
                 print(f"  sent {n} frames", flush=True)
