@@ -890,8 +890,10 @@ class Daemon:
             for k, (arbitration_id, data) in enumerate(msg.frames):
                 if k > 0:
                     self._sleep(BAM_PACKET_SPACING_S)
+                if self._stop_requested:
+                    break   # stopping: the bus is closing; nothing more goes out
                 bus = self._bus
-                if bus is None:
+                if bus is None:   # between a bus error and the reconnect
                     self.stats.dm1_not_sent += 1
                     continue
                 try:

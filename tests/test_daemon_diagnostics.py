@@ -1,7 +1,7 @@
 """The live daemon with its diagnostics stage on python-can's in-process ``virtual`` bus.
 
 A recorded fault log (replay_logs/pushrod_50mm.mcap: a push rod at 50.8 mm, Type-20 limit
-44.5 mm) is played onto the bus as fast as it goes (``play_to_bus``, realtime=False); the
+44.45 mm) is played onto the bus at SPEED x real time (``play_to_bus``, paced); the
 daemon receives it, diagnoses it in its diagnostics thread and, with DM1 enabled, transmits
 the active faults. A second virtual-bus listener receives what goes out; its frames are
 decoded back by the can-j1939 stack. Conditions are polled with a deadline, never slept on.
@@ -35,6 +35,8 @@ from airbrake_diag.vehicle import config_dir, load_vehicle
 REPO = Path(__file__).resolve().parent.parent
 PUSHROD_LOG = REPO / "replay_logs" / "pushrod_50mm.mcap"
 DEADLINE_S = 20.0
+#: Frame time played per second of wall time.
+SPEED = 5.0
 PUSHROD = load_catalogue(config_dir() / "faults.toml")["PUSHROD_OUT_OF_ADJUSTMENT"]
 PUSHROD_LINE = (f"fault RAISED PUSHROD_OUT_OF_ADJUSTMENT front_left (red, SPN "
                 f"{PUSHROD.spn_for(0)} FMI {PUSHROD.fmi})")
@@ -118,7 +120,11 @@ class Run:
         return self
 
     def play(self, frames) -> None:
-        self.sent += play_to_bus(frames, self.sender, realtime=False)
+        # paced at SPEED x real time: unpaced, 22,500 frames in a burst only measure whether
+        # the 20,000-frame receive queue holds them (bench_live.py measures the daemon's rate)
+        self.sent += play_to_bus(frames, self.sender, realtime=True,
+                                 clock=lambda: time.monotonic() * SPEED,
+                                 sleep=lambda s: time.sleep(s / SPEED))
         wait_for(lambda: self.daemon.stats.frames_processed >= self.sent, "every frame")
 
     def stop(self) -> None:
