@@ -373,6 +373,7 @@ class FoxgloveLive:
         server, self._server = self._server, None
         if server is not None:
             server.stop()
+            _wait_port_closed(self.host, self.port, timeout_s)
         self._close_channels()
         return ended
 
@@ -509,6 +510,22 @@ class FoxgloveLive:
                 self._warn_out(text)
             except Exception:  # noqa: BLE001 - a broken warning sink must not stop the view
                 pass
+
+
+def _wait_port_closed(host: str, port: int, timeout_s: float) -> None:
+    """Wait until nothing accepts on (host, port): the SDK's server stops its listener
+    asynchronously, and callers rely on the port being free when stop() returns."""
+    import socket
+
+    if not port:
+        return
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection((host, port), timeout=0.2).close()
+        except OSError:
+            return
+        time.sleep(0.02)
 
 
 class FanOut:
