@@ -60,10 +60,14 @@ sysctl -q -w net.core.rmem_max="$RMEM_BYTES" net.core.rmem_default="$RMEM_BYTES"
 status vcan_up "$(now)"
 
 # sanity: cansend -> candump on the real stack
-timeout 30 candump -L -n 1 vcan0 >"$R/sanity.log" 2>&1 &
+# (candump may take more than a second to start under TCG: send until it has seen one)
+timeout 60 candump -L -n 1 vcan0 >"$R/sanity.log" 2>&1 &
 SANITY=$!
-sleep 1
-cansend vcan0 123#DEADBEEF || fail "cansend"
+for _ in $(seq 1 100); do
+    kill -0 "$SANITY" 2>/dev/null || break
+    cansend vcan0 123#DEADBEEF || fail "cansend"
+    sleep 0.5
+done
 wait "$SANITY"
 grep -q " vcan0 123#DEADBEEF$" "$R/sanity.log" || fail "candump did not see cansend's frame"
 status sanity ok
