@@ -61,14 +61,12 @@ from airbrake_diag.io.diag_log import (
     TOPIC_FAULTS,
     application_dict,
     edge_dict,
-    edge_text,
+    edge_log_json,
     ekf_topic,
     estimate_pairs,
 )
 from airbrake_diag.io.mcap_log import (
     EVENT_LOG_LEVEL,
-    LOG_ERROR,
-    LOG_INFO,
     LOG_WARNING,
     TOPIC_EVENTS,
     TOPIC_LOG,
@@ -184,15 +182,6 @@ def event_log_json(ev: HealthEvent) -> bytes:
 def snapshot_json(s: HealthSnapshot) -> bytes:
     return json_object((("t_ns", s.t_ns), ("counters", s.counters), ("rates_hz", s.rates_hz),
                         ("stale", list(s.stale)), ("residual_rms_kpa", s.residual_rms_kpa)))
-
-
-def edge_log_json(e: FaultEdge) -> bytes:
-    """The ``/log`` (foxglove.Log) message of a fault edge."""
-    sec, nsec = divmod(e.t_ns, 1_000_000_000)
-    level = LOG_INFO if not e.raised else LOG_ERROR if e.severity == "red" else LOG_WARNING
-    return json_value({"timestamp": {"sec": sec, "nsec": nsec}, "level": level,
-                       "message": edge_text(e), "name": e.chamber_id or "vehicle",
-                       "file": "", "line": 0}).encode()
 
 
 def record_messages(record: Any) -> list[tuple[str, bytes]]:

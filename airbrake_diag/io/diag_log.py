@@ -12,14 +12,19 @@ from collections.abc import Iterable
 from airbrake_diag.diagnostics.engine import ApplicationReport
 from airbrake_diag.diagnostics.estimator import Estimate
 from airbrake_diag.diagnostics.faults import FaultEdge
-from airbrake_diag.io.mcap_log import TOPIC_LOG, McapLog, json_object
+from airbrake_diag.io.mcap_log import (
+    LOG_ERROR,
+    LOG_INFO,
+    LOG_WARNING,
+    TOPIC_LOG,
+    McapLog,
+    json_object,
+    json_value,
+)
 
 TOPIC_APPLICATIONS = "/diag/applications"
 TOPIC_FAULTS = "/diag/faults"
 TOPIC_ACTIVE = "/diag/active"
-
-#: foxglove.LogLevel values
-_INFO, _WARNING, _ERROR = 2, 3, 4
 
 
 def ekf_topic(chamber_id: str) -> str:
@@ -144,6 +149,16 @@ def edge_text(e: FaultEdge) -> str:
             f"SPN {e.spn} FMI {e.fmi}): {e.detail}")
 
 
+def edge_log_json(e: FaultEdge) -> bytes:
+    """The ``/log`` (foxglove.Log) message of a fault edge: ERROR raised red, WARNING raised
+    amber, INFO cleared (the MCAP log and the Foxglove live view write the same bytes)."""
+    sec, nsec = divmod(e.t_ns, 1_000_000_000)
+    level = LOG_INFO if not e.raised else LOG_ERROR if e.severity == "red" else LOG_WARNING
+    return json_value({"timestamp": {"sec": sec, "nsec": nsec}, "level": level,
+                       "message": edge_text(e), "name": e.chamber_id or "vehicle",
+                       "file": "", "line": 0}).encode()
+
+
 class DiagLogWriter:
     """Writes diagnostics records to an open :class:`McapLog`."""
 
@@ -172,13 +187,7 @@ class DiagLogWriter:
                 log.write_json(self._apps, r.t_ns, application_dict(r))
             elif kind is FaultEdge:
                 log.write_json(self._faults, r.t_ns, edge_dict(r))
-                sec, nsec = divmod(r.t_ns, 1_000_000_000)
-                level = (_INFO if not r.raised else _ERROR if r.severity == "red"
-                         else _WARNING)
-                log.write_json(self._log, r.t_ns, {
-                    "timestamp": {"sec": sec, "nsec": nsec}, "level": level,
-                    "message": edge_text(r), "name": r.chamber_id or "vehicle", "file": "",
-                    "line": 0})
+                log.write_raw(self._log, r.t_ns, edge_log_json(r))
             else:
                 log.write_records([r])
 
