@@ -312,13 +312,19 @@ class LiveSinks:
 
 
 def start_sinks(args, vehicle) -> LiveSinks:
-    """Start what ``--serve`` and ``--foxglove`` ask for (clear errors if they cannot)."""
+    """Start what ``--serve`` and ``--foxglove`` ask for (clear errors if they cannot).
+    ``vehicle``: the VehicleConfig, or a callable returning it, called only when a sink is
+    started (replay reads the log's embedded vehicle for it)."""
     import os
 
     from airbrake_diag.errors import ConfigError
 
     if getattr(args, "serve", None) is None and getattr(args, "token", None):
         raise AirbrakeDiagError("--token applies to --serve only")
+    if getattr(args, "serve", None) is None and getattr(args, "foxglove", None) is None:
+        return LiveSinks(None, [], [])
+    if callable(vehicle):
+        vehicle = vehicle()
     started: list = []
     urls: list[str] = []
     try:
@@ -351,8 +357,6 @@ def start_sinks(args, vehicle) -> LiveSinks:
         for s in started:
             s.stop()
         raise
-    if not started:
-        return LiveSinks(None, [], [])
     if len(started) == 1:
         return LiveSinks(started[0], started, urls)
     from airbrake_diag.foxglove_live import FanOut

@@ -129,8 +129,7 @@ def run(args: argparse.Namespace) -> int:
     if args.summary is not None and args.no_diagnostics:
         raise AirbrakeDiagError("--summary needs the diagnostics stage (drop --no-diagnostics)")
     printer = None if args.quiet_faults else EdgePrinter(sys.stdout, bar)
-    live = (start_sinks(args, vehicle or _vehicle_of(args.input))
-            if args.serve is not None or args.foxglove is not None else start_sinks(args, None))
+    live = start_sinks(args, vehicle or (lambda: _vehicle_of(args.input)))
     for url in live.urls:
         print(url, flush=True)
     try:
