@@ -7,6 +7,9 @@
      +-- InputDataError          an input file (CSV, log) is malformed; says file, row, column
      |    +-- LogFormatError     a recorded log (MCAP, candump) is unreadable or truncated
      +-- ScenarioError           an unknown scenario or a fault specification that makes no sense
+     +-- CommissioningError      logs that cannot commission a baseline (no usable application,
+                                 active faults, a fit far above the sensor noise), or a bad
+                                 baseline file
 
 The command line turns any of these into a one-line message and exit status 2; anything else
 is a bug and keeps its traceback.
@@ -35,3 +38,8 @@ class LogFormatError(InputDataError):
     """A recorded log (MCAP or candump) cannot be read: not the format, truncated or corrupt.
 
     Says which file and, where it can, the byte offset or line number."""
+
+
+class CommissioningError(AirbrakeDiagError):
+    """Commissioning refused: the logs hold no usable application, show active faults, or the
+    fit explains them far worse than the sensor noise; or a baseline file is unusable."""
