@@ -25,7 +25,7 @@ from pathlib import Path, PurePosixPath
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.errors import ConfigError, LogFormatError
 from airbrake_diag.io import mcap_log
-from airbrake_diag.io.candump import CandumpLineError, CandumpReader, CandumpStats, parse_line
+from airbrake_diag.io.candump import CandumpReader, CandumpStats
 from airbrake_diag.io.diag_log import DiagLogWriter
 from airbrake_diag.io.mcap_log import McapLog
 from airbrake_diag.pipeline import Pipeline
@@ -247,47 +247,32 @@ class FrameSource:
 
 
 def open_frames(path: str | Path) -> FrameSource:
-    """The raw frames of an MCAP log written by airbrake-diag or of a candump log (told
-    apart by content, not by name).
+    """The raw frames of a recorded log: an MCAP log written by airbrake-diag or a candump
+    ``-L`` log (the fast readers), or any log python-can reads (ASC, BLF, TRC, CSV, SQLite,
+    MF4 with asammdf) or plain candump output; told apart by content, then by extension
+    (:func:`airbrake_diag.io.logformats.sniff_format`).
 
     Raises
     ------
     LogFormatError
-        Unreadable file, an incomplete MCAP, an MCAP without raw frames.
+        Unreadable file, an incomplete MCAP, an MCAP without raw frames, a file of no
+        accepted format (the message lists them).
     """
-    try:
-        with open(path, "rb") as f:
-            head = f.read(8)
-    except OSError as exc:
-        raise LogFormatError(f"cannot read {path}: {exc.strerror}") from exc
-    if head == mcap_log.MAGIC:
+    from airbrake_diag.io import logformats
+
+    kind = logformats.sniff_format(path)
+    if kind == "mcap":
         metadata = mcap_log.read_metadata(path)  # also checks that the file is complete
         return FrameSource(str(path), "mcap", mcap_log.read_frames(path),
                            mcap_log.frame_count(path), metadata=metadata)
-    _sniff_candump(path)
-    reader = CandumpReader(path)
-    return FrameSource(str(path), "candump", _checked_candump(reader), None,
-                       candump_stats=reader.stats)
-
-
-def _sniff_candump(path: str | Path, lines: int = 50) -> None:
-    """Raise LogFormatError now (before an output exists) if none of the first non-blank
-    lines is a candump frame."""
-    from itertools import islice
-
-    with open(path, encoding="ascii", errors="replace") as f:
-        head = [line for line in islice(f, 10 * lines) if line.strip()][:lines]
-    if not head:
-        return
-    reasons = []
-    for line in head:
-        try:
-            parse_line(line)
-            return
-        except CandumpLineError as exc:
-            reasons.append(str(exc))
-    raise LogFormatError(f"{path}: not a candump log (none of the first {len(head)} line(s) "
-                         f"is a frame; the first: {reasons[0]})")
+    if kind == "candump":
+        reader = CandumpReader(path)
+        return FrameSource(str(path), "candump", _checked_candump(reader), None,
+                           candump_stats=reader.stats)
+    if kind == "candump_output":
+        output = logformats.CandumpOutputReader(path)
+        return FrameSource(str(path), kind, iter(output), None, candump_stats=output.stats)
+    return FrameSource(str(path), kind, logformats.read_python_can(path, kind), None)
 
 
 def _checked_candump(reader: CandumpReader) -> Iterator[RawFrame]:
