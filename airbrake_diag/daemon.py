@@ -451,6 +451,8 @@ class Daemon:
         self.watchdog_s = watchdog_s if watchdog_s is not None else watchdog_period_s()
         self.queue_frames = queue_frames or self.bus_config.receive_queue_frames
         self.failure: str | None = None
+        #: The OSError that stopped the writer (a full disk), None if the log was written.
+        self.write_error: OSError | None = None
         self.stop_reason: str | None = None
         self.bus_open = False
         self.ready_sent = False
@@ -972,6 +974,8 @@ class Daemon:
             closing, log = log, None
             closing.close()
         except BaseException as exc:
+            if isinstance(exc, OSError):
+                self.write_error = exc
             self._fail("writing the log", exc)
             if log is not None:
                 try:

@@ -43,3 +43,10 @@ class LogFormatError(InputDataError):
 class CommissioningError(AirbrakeDiagError):
     """Commissioning refused: the logs hold no usable application, show active faults, or the
     fit explains them far worse than the sensor noise; or a baseline file is unusable."""
+
+
+class OutputError(AirbrakeDiagError):
+    """An output file cannot be written or completed: names the file and the fix.
+
+    A partial output is removed (or, for the daemon's live log, left for ``recover``) before
+    this is raised."""

@@ -28,6 +28,7 @@ from airbrake_diag.io import mcap_log
 from airbrake_diag.io.candump import CandumpReader, CandumpStats
 from airbrake_diag.io.diag_log import DiagLogWriter
 from airbrake_diag.io.mcap_log import McapLog
+from airbrake_diag.outpath import atomic_output, check_output_path
 from airbrake_diag.pipeline import Pipeline
 from airbrake_diag.records import HealthSnapshot, RawFrame
 from airbrake_diag.vehicle import VehicleConfig, load_vehicle
@@ -345,6 +346,8 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
     if out_path is not None and Path(out_path).exists() and \
             Path(out_path).resolve() == Path(in_path).resolve():
         raise LogFormatError(f"{in_path}: the output would overwrite the input")
+    if out_path is not None:
+        check_output_path(out_path, inputs=(in_path,))
     source = open_frames(in_path)
     dbc_text = None
     if vehicle is None:
@@ -354,20 +357,42 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
         else:
             vehicle = load_vehicle(None)
     extra = {"source": "replay", "replayed_from": str(in_path), "input_format": source.kind}
-    log = None
-    if out_path is not None:
-        log = McapLog.open(out_path, vehicle, software_version, extra, compression=compression,
-                           dbc_text=dbc_text)
-    try:
+
+    def run(log: McapLog | None) -> ReplaySummary:
         summary = replay_frames(source.frames, Pipeline(vehicle), log, bus=bus,
                                 realtime=realtime, clock=clock, sleep=sleep,
                                 progress=progress, total=source.total,
                                 diagnostics=Diagnostics(vehicle) if diagnostics else None,
                                 on_diagnostics=on_diagnostics, on_records=on_records)
-    finally:
-        if log is not None:
-            log.close()
+        if summary.frames == 0:
+            raise LogFormatError(_no_frames_message(in_path, source))
+        return summary
+
+    if out_path is None:
+        return run(None), source, vehicle
+    # written to a temporary file and renamed when complete: a failure (a bad input found
+    # half-way, a full disk, Ctrl-C) leaves no partial output and an existing file as it was
+    with atomic_output(out_path, inputs=(in_path,)) as tmp:
+        log = McapLog.open(tmp, vehicle, software_version, extra, compression=compression,
+                           dbc_text=dbc_text)
+        try:
+            summary = run(log)
+        except BaseException:
+            try:
+                log.close()
+            except Exception:  # noqa: BLE001 - already failing: the first error counts
+                pass
+            raise
+        log.close()
     return summary, source, vehicle
+
+
+def _no_frames_message(path: str | Path, source: FrameSource) -> str:
+    stats = source.candump_stats
+    if stats is not None:
+        found = stats.summary() if stats.lines else "no lines"
+        return f"{path}: no CAN frame to replay ({found}): nothing written"
+    return f"{path}: the log holds no CAN frame to replay: nothing written"
 
 
 def derived_messages(path: str | Path, exclude: Iterable[str] = (mcap_log.TOPIC_FRAMES,)

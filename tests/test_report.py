@@ -186,6 +186,6 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys):
     junk.write_text("hello\n")
     assert main(["report", str(junk), "--out", str(tmp_path / "r.html")]) == 2
     assert "not a candump log" in capsys.readouterr().err
-    assert main(["report", str(PUSHROD), "--out", str(tmp_path / "nodir" / "r.html")]) == 2
-    assert "no such directory" in capsys.readouterr().err
+    assert main(["report", str(PUSHROD), "--out", str(tmp_path / "nodir" / "r.html")]) == 3
+    assert "does not exist" in capsys.readouterr().err  # an output error (issue 11)
     assert not (tmp_path / "r.html").exists()

@@ -1,26 +1,53 @@
 """Entry point of the ``airbrake-diag`` command (``[project.scripts]`` in pyproject.toml).
 
 Subcommands are the modules of :mod:`airbrake_diag.cli` that define ``add_subparser``; they are
-found here, so a new subcommand needs no change to this file. Errors the package raises on
-purpose (:class:`~airbrake_diag.errors.AirbrakeDiagError`) become one line on stderr and exit
-status 2; anything else is a bug and keeps its traceback.
+found here, so a new subcommand needs no change to this file.
+
+One error path (docs/reliability.md): errors the package raises on purpose
+(:class:`~airbrake_diag.errors.AirbrakeDiagError`) and the ``OSError`` of a file become one
+line on stderr naming the file and the fix, with the exit statuses of :data:`EXIT_STATUSES`;
+an interrupt (Ctrl-C) exits 130. Anything else is a bug: it keeps its traceback, followed by
+a line asking to report it, and exits 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import pkgutil
 import sys
+import traceback
 from collections.abc import Sequence
 
 import airbrake_diag.cli as cli_package
 from airbrake_diag import __version__
-from airbrake_diag.errors import AirbrakeDiagError
+from airbrake_diag.errors import AirbrakeDiagError, OutputError
 
 PROG = "airbrake-diag"
-#: Exit status of a usage or input error (as argparse uses for usage errors).
+#: Exit status of a bug (an unexpected exception: traceback and a request to report it), and
+#: of ``run`` when the daemon stopped because it could not do its job.
+EXIT_BUG = 1
+#: Exit status of a usage, input or config error (as argparse uses for usage errors).
 EXIT_ERROR = 2
+#: Exit status of an output error: the output cannot be written (a directory, a missing or
+#: read-only directory, a device node, no permission, a full disk).
+EXIT_OUTPUT = 3
+#: Exit status after an interrupt (SIGINT, Ctrl-C): 128 + 2, as the shells report it.
+EXIT_INTERRUPTED = 130
+#: Every exit status and what it means (the ``--help`` epilog and docs/reliability.md).
+EXIT_STATUSES = {
+    0: "success",
+    EXIT_BUG: "a bug (traceback printed, please report it), or `run` stopped on a failure",
+    EXIT_ERROR: "usage, input file or config error (one line names the file and the fix)",
+    EXIT_OUTPUT: "output error: cannot write the output (directory, permission, device "
+                 "node, disk full); a partial output is removed (`run`: kept for `recover`)",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C / SIGINT); a partial output is removed",
+}
+#: Where bugs are reported.
+REPORT_URL = "the airbrake-diag issue tracker"
+_OUTPUT_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS,
+                            errno.EISDIR})
 
 
 def subcommand_modules() -> list[str]:
@@ -35,7 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Model-based diagnostics for S-cam truck air brakes (Subramanian 2003 "
                     "thesis model). Pressures on the command line and in CSV files are kPa "
-                    "gauge unless a flag says psig.")
+                    "gauge unless a flag says psig.",
+        epilog="exit status: " + "; ".join(f"{k} {v}" for k, v in EXIT_STATUSES.items())
+               + " (docs/reliability.md)")
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     subparsers = parser.add_subparsers(title="subcommands", dest="command", metavar="COMMAND")
     subparsers.required = True
@@ -52,18 +81,64 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, usage errors: argparse already printed
         return exc.code if isinstance(exc.code, int) else EXIT_ERROR
+    where = f"{PROG} {args.command}"
     try:
         return int(args.func(args) or 0)
+    except OutputError as exc:
+        _error_line(f"{where}: error: {_one_line(str(exc))}")
+        return EXIT_OUTPUT
     except AirbrakeDiagError as exc:
-        print(f"{PROG} {args.command}: error: {_one_line(str(exc))}", file=sys.stderr)
+        _error_line(f"{where}: error: {_one_line(str(exc))}")
         return EXIT_ERROR
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+        _error_line(f"{where}: interrupted")
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:  # `... | head`: the reader went away; nothing more to say
+        _quiet_stdout()
+        return EXIT_OUTPUT
+    except OSError as exc:  # a file the command did not wrap: still one line, not a bug
+        name = f"{exc.filename}: " if exc.filename else ""
+        _error_line(f"{where}: error: {name}{_one_line(exc.strerror or str(exc))}")
+        return EXIT_OUTPUT if exc.errno in _OUTPUT_ERRNOS else EXIT_ERROR
+    except Exception:  # noqa: BLE001 - a bug: the traceback, and how to report it
+        traceback.print_exc()
+        _error_line(f"{where}: internal error (a bug in airbrake-diag {__version__}): please "
+                    f"report it to {REPORT_URL} with the traceback above and the command line")
+        return EXIT_BUG
 
 
 def _one_line(message: str) -> str:
-    return " ".join(message.split())
+    """``message`` on one line, C0/C1 control characters escaped (a file name or a config
+    string must not move the cursor or recolour the terminal)."""
+    return escape_controls(" ".join(message.split()))
+
+
+def escape_controls(text: str) -> str:
+    """``text`` with C0 and C1 control characters (ESC, CSI, BEL, ...) as ``\\xNN`` escapes."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() or c == " " else
+                   (f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}")
+                   for c in text)
+
+
+def _error_line(text: str) -> None:
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except (OSError, ValueError):  # stderr closed: the exit status still says it
+        pass
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null so that the interpreter's final flush
+    does not print a second error."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

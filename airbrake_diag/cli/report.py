@@ -10,8 +10,6 @@ the CVSA out-of-service projection (``docs/report.md``).
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
 from pathlib import Path
 
 from airbrake_diag.errors import InputDataError
@@ -42,8 +40,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and out.resolve() == Path(args.input).resolve():
         raise InputDataError(f"{args.out}: the report would overwrite the log")
-    if not out.parent.is_dir():
-        raise InputDataError(f"{args.out}: no such directory {out.parent}")
+    from airbrake_diag.outpath import atomic_output, check_output_path
+
+    check_output_path(out, inputs=(args.input,))  # before the work: a device node is refused
     from airbrake_diag.report.html import render_html
     from airbrake_diag.report.load import load_report
 
@@ -54,18 +53,10 @@ def run(args: argparse.Namespace) -> int:
         vehicle = load_vehicle(args.config)
     report = load_report(args.input, vehicle)
     text = render_html(report)
-    # written next to the target and renamed: a reader never sees half a report
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; a report is for sharing
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # written next to the target and renamed: a reader never sees half a report, a failure
+    # leaves nothing behind, a target that is not a regular file is never replaced
+    with atomic_output(out, inputs=(args.input,)) as tmp:
+        tmp.write_text(text, encoding="utf-8")
     if report.diagnostics_note:
         print(f"report: {report.diagnostics_note}")
     print(f"report: {len(report.applications)} application(s), {len(report.fault_spans)} "

@@ -31,8 +31,11 @@ DEFAULT_LOG = f"airbrake-{TIME_PLACEHOLDER}.mcap"
 STOP_TIMEOUT_S = 60.0
 #: The interpreter's thread switch interval while the daemon runs [s] (default 0.005).
 SWITCH_INTERVAL_S = 0.001
-#: Exit status when the daemon stopped because it could not do its job (the log failed).
+#: Exit status when the daemon stopped because it could not do its job.
 EXIT_FAILURE = 1
+#: Exit status when the log could not be written (a full disk): as every command's output
+#: error (:data:`airbrake_diag.cli.main.EXIT_OUTPUT`).
+EXIT_OUTPUT = 3
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -87,15 +90,18 @@ def run(args: argparse.Namespace) -> int:
                                 f"supported; use one of {', '.join(SUPPORTED_INTERFACES)}")
     from airbrake_diag.io.mcap_log import McapLog  # the mcap package only when logging
 
+    from airbrake_diag.outpath import check_output_path, output_error
+
     started = datetime.now(UTC)
     path = log_path(args.log, started)
+    check_output_path(path, option="--log")  # a directory, a device node, a FIFO: refused
     try:
         stream = open(path, "wb" if args.overwrite else "xb")  # noqa: SIM115 - writer closes
     except FileExistsError:
         raise AirbrakeDiagError(f"{path} exists; pass --overwrite or put {TIME_PLACEHOLDER} "
                                 f"in --log") from None
     except OSError as exc:
-        raise AirbrakeDiagError(f"cannot create {path}: {exc.strerror or exc}") from exc
+        raise output_error(path, exc) from exc
 
     metadata = {"interface": bus.interface, "channel": bus.channel,
                 "started_utc": started.isoformat(), "command": " ".join(sys.argv)}
@@ -139,16 +145,28 @@ def run(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         sys.setswitchinterval(switch_interval_s)
+        close_error = None
         if (daemon.finished or not daemon.started) and not stream.closed:
-            stream.close()  # McapLog.close() may have closed it already
+            try:
+                stream.close()  # McapLog.close() may have closed it already
+            except OSError as exc:  # a full disk: the buffered tail cannot be written
+                close_error = exc
         live.stop()
     elapsed_s = time.monotonic() - t0
     for line in summary_lines(daemon, path, elapsed_s):
-        print(line)
+        print(line, flush=True)
     if not finished:
         print(f"airbrake-diag run: error: the threads did not stop within {STOP_TIMEOUT_S:g} s",
               file=sys.stderr)
         return EXIT_FAILURE
+    write_error = daemon.write_error or close_error
+    if write_error is not None:
+        # the log holds everything up to its last flush (once a second): recover makes it
+        # a valid file
+        err = output_error(path, write_error, partial="the log holds what was flushed; "
+                           f"`airbrake-diag recover {path} FIXED.mcap` makes it whole")
+        print(f"airbrake-diag run: error: {err}", file=sys.stderr)
+        return EXIT_OUTPUT
     if daemon.failure is not None:
         print(f"airbrake-diag run: error: {daemon.failure}", file=sys.stderr)
         return EXIT_FAILURE

@@ -269,6 +269,7 @@ _BOOL = (b"false", b"true")
 _MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel id, sequence, log, publish time
 _MSG_HEAD_SIZE = _MSG_HEAD.size  # 31
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
+_U64_MAX = (1 << 64) - 1
 
 
 def _compressor(name: str):
@@ -309,12 +310,23 @@ class _ChunkWriter:
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self.finished = False
+        #: The OSError of a failed write: the file ends at its last complete record, nothing
+        #: more is written (``recover`` rewrites it); None while writing works.
+        self.broken: OSError | None = None
+        #: Messages refused by :meth:`add` (a time MCAP cannot store).
+        self.rejected = 0
         self._write(MAGIC)
         self._write_record(Header(profile="", library=library))
 
     # -------------------------------------------------------------- low level
     def _write(self, data: bytes) -> None:
-        self._stream.write(data)
+        if self.broken is not None:
+            raise OSError(self.broken.errno, f"an earlier write failed ({self.broken.strerror})")
+        try:
+            self._stream.write(data)
+        except OSError as exc:
+            self.broken = exc
+            raise
         self._pos += len(data)
         self._crc = zlib.crc32(data, self._crc)
 
@@ -357,8 +369,14 @@ class _ChunkWriter:
         """Append a message (log_time = publish_time = ``t_ns``, next sequence number).
 
         Only queued: the records, sequence numbers and message indexes of a chunk are made
-        in one compiled call when it closes (:func:`mcap_chunks.assemble_chunk`).
+        in one compiled call when it closes (:func:`mcap_chunks.assemble_chunk`). A time that
+        an MCAP record cannot hold (negative, >= 2^64 ns, not a number) is refused here with
+        a ``ValueError`` (counted in :attr:`rejected`), so that it never reaches a chunk and
+        closing the chunk cannot fail on it.
         """
+        if not 0 <= t_ns <= _U64_MAX:
+            self.rejected += 1
+            raise ValueError(f"message time {t_ns!r} ns is outside 0..2^64-1: not written")
         self._q += (cid, t_ns, data)
         size = self._q_bytes + _MSG_HEAD_SIZE + len(data)
         self._q_bytes = size
@@ -397,13 +415,12 @@ class _ChunkWriter:
                 pubs[i] = pub
             self._explicit.clear()
         counts = np.array(self._n, np.int64)
+        # nothing of the writer's state changes until the chunk is on its way to the file:
+        # a failure before that (assembling, compressing) keeps every queued message
         records, index, first, number, t0, t1 = assemble_chunk(
             np.array(q[0::3], np.int64), times, pubs, seqs,
             np.fromiter(map(len, datas), np.int64, m),
             np.frombuffer(b"".join(datas), np.uint8), counts)
-        self._n = counts.tolist()
-        q.clear()
-        self._q_bytes = 0
         raw = records.tobytes()
         t0, t1 = int(t0), int(t1)
         crc = zlib.crc32(raw)
@@ -413,8 +430,10 @@ class _ChunkWriter:
         head = (_CHUNK_HEAD.pack(Opcode.CHUNK, body_len, t0, t1, len(raw), crc)
                 + struct.pack("<I", len(name)) + name + struct.pack("<Q", len(packed)))
         chunk_start = self._pos
-        self._write(head)
-        self._write(packed)
+        self._write(head + packed)
+        self._n = counts.tolist()
+        q.clear()
+        self._q_bytes = 0
         index_start = self._pos
         offsets: dict[int, int] = {}
         parts = []
@@ -442,13 +461,20 @@ class _ChunkWriter:
     def flush(self) -> None:
         """Close the open chunk (if it has messages) and flush the stream (no fsync)."""
         self._end_chunk()
-        self._stream.flush()
+        try:
+            self._stream.flush()
+        except OSError as exc:
+            self.broken = exc
+            raise
 
     # -------------------------------------------------------------- summary
     def finish(self) -> None:
         """Write data end, summary, summary offsets, footer and the closing magic."""
         if self.finished:
             return
+        if self.broken is not None:
+            raise OSError(self.broken.errno, f"the log is incomplete: an earlier write failed "
+                                             f"({self.broken.strerror})")
         self._end_chunk()
         self._write_record(DataEnd(data_section_crc=self._crc))
         summary_start = self._pos
@@ -484,13 +510,15 @@ class _ChunkWriter:
         crc = zlib.crc32(summary)
         crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start,
                                      summary_offset_start), crc)
-        self._stream.write(summary)
         footer = RecordBuilder()
         Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
                summary_crc=crc).write(footer)
-        self._stream.write(footer.end())
-        self._stream.write(MAGIC)
-        self._stream.flush()
+        try:
+            self._stream.write(summary + footer.end() + MAGIC)
+            self._stream.flush()
+        except OSError as exc:
+            self.broken = exc
+            raise
         self.finished = True
 
 
@@ -799,11 +827,18 @@ class McapLog:
     def close(self) -> None:
         """Finish the file (summary and indexes); closes the file if :meth:`open` made it.
         Safe to call twice."""
-        if not self._w.finished:
-            self._w.finish()
-        if self._owned is not None:
-            self._owned.close()
-            self._owned = None
+        try:
+            if not self._w.finished:
+                self._w.finish()
+        finally:
+            owned, self._owned = self._owned, None
+            if owned is not None:
+                try:
+                    owned.close()
+                except OSError:
+                    if self._w.broken is None:
+                        raise  # the close itself failed: say so
+                    # else already failing: finish() raised the error that counts
 
     @property
     def closed(self) -> bool:
@@ -1410,7 +1445,11 @@ def recover(in_path: str | Path, out_path: str | Path, *, compression: str = "zs
         first = next(it, None)  # validates the magic before the output is created
         import mcap
 
-        with open(dst, "wb") as out:
+        from airbrake_diag.outpath import atomic_output
+
+        # written whole or not at all (a full disk, Ctrl-C): never half a recovered file
+        with atomic_output(dst, inputs=(src,), option="OUT.mcap") as tmp, \
+                open(tmp, "wb") as out:
             w = _ChunkWriter(out, f"airbrake-diag recover; mcap-python {mcap.__version__}",
                              compression, chunk_bytes)
             schema_map: dict[int, int] = {}
