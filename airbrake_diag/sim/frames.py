@@ -62,7 +62,6 @@ def simulate_frames(vehicle: VehicleConfig, inputs: InputSeries,
                                t0_s=float(inputs.t_s[0]), supply_pa=float(inputs.supply_pa[0]))
               for c in chambers}
     n = len(inputs)
-    t_rel = inputs.t_s - inputs.t_s[0]
     truth_t = {c.id: np.empty(n) for c in chambers}
     truth_p = {c.id: np.empty(n) for c in chambers}
     truth_x = {c.id: np.empty(n) for c in chambers}
@@ -79,15 +78,34 @@ def simulate_frames(vehicle: VehicleConfig, inputs: InputSeries,
             truth_p[c.id][i] = (m.chamber_pa - p_atm) * 1e-3
             truth_x[c.id][i] = m.pushrod_m * 1e3
         supply_kpa[i] = (models[chambers[0].id].supply_pa - p_atm) * 1e-3
+    frames = encode_frames(vehicle, inputs, truth_t, truth_p, supply_kpa, sensor, seed,
+                           schedule, codec)
+    return SimulatedBus(frames, truth_t, truth_p, truth_x)
+
+
+def encode_frames(vehicle: VehicleConfig, inputs: InputSeries, truth_t: dict[str, np.ndarray],
+                  truth_kpa: dict[str, np.ndarray], supply_kpa: np.ndarray,
+                  sensor: SensorSpec | None, seed: int, schedule: FrameSchedule,
+                  codec: FrameCodec) -> list[RawFrame]:
+    """Treadle, supply and chamber frames of a plant's truth, in time order.
+
+    ``truth_t``/``truth_kpa``: per chamber the truth sample times [s] (one per input row, at
+    the chamber's schedule slot) and pressures [kPa gauge]; ``supply_kpa`` the plant's supply
+    [kPa gauge] per input row. ``sensor`` (rate ignored) applies to the chamber pressures.
+    Shared by every plant that simulates a bus (:mod:`airbrake_diag.sim.truck`).
+    """
+    chambers = vehicle.chambers
+    n = len(inputs)
+    t_rel = inputs.t_s - inputs.t_s[0]
     rng = np.random.default_rng(seed)
     measured: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for c in chambers:
         if sensor is None:
-            measured[c.id] = (truth_t[c.id], truth_p[c.id])
+            measured[c.id] = (truth_t[c.id], truth_kpa[c.id])
         else:
             rate = 1.0 / float(np.median(np.diff(inputs.t_s))) if n > 1 else 1000.0
             spec = SensorSpec(**{**sensor.__dict__, "rate_hz": rate})
-            s = measure(truth_t[c.id], truth_p[c.id], spec, rng)
+            s = measure(truth_t[c.id], truth_kpa[c.id], spec, rng)
             measured[c.id] = (s.t_s, s.values)
 
     frames: list[tuple[int, int, RawFrame]] = []  # (t_ns, order, frame)
@@ -116,4 +134,4 @@ def simulate_frames(vehicle: VehicleConfig, inputs: InputSeries,
             arb, data = codec.encode_chamber(float(values[j]), slot, c.source_address)
             frames.append((t_ns, 2 + k, RawFrame(t_ns, arb, data)))
     frames.sort(key=lambda x: (x[0], x[1]))
-    return SimulatedBus([f for _, _, f in frames], truth_t, truth_p, truth_x)
+    return [f for _, _, f in frames]
