@@ -1,0 +1,498 @@
+"""Compiled whole-vehicle model: one treadle valve, relay valves, control lines, chambers.
+
+The thesis model of :mod:`airbrake_diag.model.kernel` (one E-7 treadle valve filling one
+chamber) generalised to a vehicle topology, in ONE state vector integrated with classical RK4
+at dt = 1e-4 s (chapter V). Pure and compiled with numba: no clock, no I/O. Pressures are
+absolute [Pa], lengths [m], areas [m^2], masses [kg], times [s]. Equation numbers refer to
+chapter IV of S. C. Subramanian's thesis (``shared/thesis.txt``).
+
+Elements
+--------
+* **Volumes** (rows of ``vp``, layout ``V_*``): brake chambers, (4.55)/(4.58) with their own
+  type area, return spring, dead volume (+ hose) and contact stroke, and control lines
+  (constant volume, ``V_KIND`` = 1). Each volume is an *output* of exactly one valve.
+* **Valves** (rows of ``kp``, layout ``K_*``), evaluated in row order:
+
+  - kind 0, the treadle valve's primary circuit: the force balances (4.15)/(4.17) of
+    :func:`kernel.treadle_valve` (secondary circuit off in ``prm``), exactly as the bench;
+  - kind 1, a *relay-type piston* piloted by the pressure of another valve's delivery with no
+    delay: the treadle's secondary circuit, whose delivery follows the primary (the labelled
+    ASSUMPTION of issue 10; its offset is Bendix BW1622's "No. 1 about 4 psi greater than
+    No. 2");
+  - kind 2, a relay valve piloted by a control line seen through a transport delay.
+
+  The relay-type balance is the quasi-static form of the thesis relay piston (4.35) (apply,
+  hold) and (4.37) (exhaust), written in gauge pressures like the secondary circuit of the
+  bench kernel: control pressure on top of the piston, delivery underneath, inlet travel
+  x_st (4.24)-(4.27), an offset preload, and for kind 2 a crack pressure below which the
+  piston does not reach the inlet valve::
+
+      K_app x_in = (P_c - P_d) A - F_off  - K_app x_st     (inlet opening, open if > 0)
+      K_ex  x_ex = (P_d - P_c) A - F_ex                     (exhaust opening, open if > 0)
+
+  Openings are bounded by a lift (as the treadle's) and give curtain areas 2 pi r x (4.51).
+* **Supply of a valve**: the regulated supply input, or (``K_V_RES`` > 0) the valve's own
+  reservoir, an isothermal ideal-gas tank (4.42) charged from the supply input through an
+  orifice ``K_A_CHG`` by (4.66).
+
+Flow into a volume ``o`` fed by valve ``v`` is (4.66) through the valve's opening times the
+volume's own line factor: inlet f(P_o, A_in,v s_o) from the valve's supply, exhaust
+f(P_o, A_ex,v s_o) to atmosphere, leak f(P_o, A_leak,o) to atmosphere, with
+s_o = line factor of the valve x the volume's restriction. Each output has its own line (the
+bench calibration shows the line, not the seat, limits the flow: the line factor is 0.065),
+so a restricted hose slows its own chamber only. The delivery pressure P_d in a valve's
+balance is the mean pressure of its outputs (for the bench's single chamber, the chamber
+pressure itself: the bench model is the one-output case and gives the same numbers).
+
+Numerics (as in the bench kernel, see its docstring): (4.65) in conservative mass form with
+the chamber air mass as the RK4 variable, the isentropic temperature reference of each volume
+fixed over a step from its valve's phase at the start of the step, every stage clamped to the
+physically reachable interval [min(P_atm, P), max(P_supply, P)], inputs held over a step.
+A relay's control pressure is the control-line pressure ``K_DELAY`` whole steps earlier,
+constant over a step (a transport delay counted in RK4 steps: exact when the steps are whole
+dt, which :func:`advance` takes except for the remainder that lands on a requested time).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from airbrake_diag.model.kernel import (
+    C_D, CHOKED, CRIT, GAMMA, P_ATM, PHASE_EXHAUST, PHASE_HOLD, R_GAS, T_ATM, T_O, T_RES,
+    _bounded, _clamp, _nozzle, _phase, treadle_valve,
+)
+
+#: Columns of the volume table ``vp`` (one row per chamber or control line).
+VOLUME_COLUMNS = (
+    "a_b_m2", "k_b_n_per_m", "f_kbi_n", "v_o1_m3", "x_bmax_m", "leak_area_m2",
+    "flow_area_scale", "valve", "kind",
+    # derived by fill_volume_derived
+    "p_t_pa", "p_c_pa", "mu_t", "mu_c",
+)
+(V_AB, V_KB, V_FKBI, V_VO1, V_XBMAX, V_LEAK, V_SCALE, V_VALVE, V_KIND,
+ V_PT, V_PC, V_MUT, V_MUC) = range(len(VOLUME_COLUMNS))
+N_VCOL = len(VOLUME_COLUMNS)
+VOLUME_CHAMBER, VOLUME_LINE = 0, 1
+
+#: Columns of the valve table ``kp`` (row 0 is the treadle's primary circuit).
+VALVE_COLUMNS = (
+    "kind", "r_in_m", "r_ex_m", "lift_in_max_m", "lift_ex_max_m", "line_area_factor",
+    "piston_area_m2", "k_apply_n_per_m", "k_exhaust_n_per_m", "x_st_m", "f_offset_n",
+    "f_exhaust_n", "crack_pa", "control", "delay_steps", "reservoir_volume_m3",
+    "charge_area_m2",
+)
+(K_KIND, K_RIN, K_REX, K_LIN, K_LEX, K_AFAC, K_APIST, K_KAPP, K_KEX, K_XST, K_FOFF, K_FEX,
+ K_CRACK, K_CTRL, K_DELAY, K_VRES, K_ACHG) = range(len(VALVE_COLUMNS))
+N_KCOL = len(VALVE_COLUMNS)
+VALVE_TREADLE, VALVE_FOLLOWER, VALVE_RELAY = 0, 1, 2
+
+#: Discrete state ``disc``: x_pe reference of (4.17) [m], history head, then one phase per valve.
+D_XPE, D_HEAD, D_PHASE0 = 0, 1, 2
+
+#: Rows of the per-volume flow diagnostics ``vflow`` [kg/s], RK4-weighted step means.
+F_IN, F_EX, F_LEAK = 0, 1, 2
+
+_jit = numba.njit(cache=True, fastmath=False, nogil=True)
+
+
+@_jit
+def fill_volume_derived(vp, p_atm, gamma):
+    """Fill the derived columns of the volume table in place: push-out pressure P_t and
+    contact pressure (4.55)/(4.58), and the scaled masses at both (see :func:`scaled_mass`)."""
+    for o in range(vp.shape[0]):
+        if vp[o, V_KIND] == VOLUME_LINE or vp[o, V_AB] <= 0.0:
+            vp[o, V_PT] = np.inf
+            vp[o, V_PC] = np.inf
+            vp[o, V_MUT] = np.inf
+            vp[o, V_MUC] = np.inf
+            continue
+        a_b = vp[o, V_AB]
+        p_t = p_atm + vp[o, V_FKBI] / a_b
+        p_c = p_t + vp[o, V_KB] * vp[o, V_XBMAX] / a_b
+        vp[o, V_PT] = p_t
+        vp[o, V_PC] = p_c
+        vp[o, V_MUT] = p_t ** (1.0 / gamma) * vp[o, V_VO1]
+        vp[o, V_MUC] = p_c ** (1.0 / gamma) * (vp[o, V_VO1] + a_b * vp[o, V_XBMAX])
+    return vp
+
+
+@_jit
+def pushrod_stroke(p, vp, o, p_atm):
+    """Push-rod stroke x_b [m] of volume ``o`` at pressure ``p`` [Pa abs], (4.58), bounded to
+    [0, x_bmax]; 0 for a control line."""
+    if vp[o, V_KIND] == VOLUME_LINE:
+        return 0.0
+    x = ((p - p_atm) * vp[o, V_AB] - vp[o, V_FKBI]) / vp[o, V_KB]
+    if x < 0.0:
+        return 0.0
+    if x > vp[o, V_XBMAX]:
+        return vp[o, V_XBMAX]
+    return x
+
+
+@_jit
+def volume_m3(p, vp, o, p_atm):
+    """Gas volume [m^3] of volume ``o`` at pressure ``p``: (4.55)/(4.67) for a chamber."""
+    return vp[o, V_VO1] + vp[o, V_AB] * pushrod_stroke(p, vp, o, p_atm)
+
+
+@_jit
+def scaled_mass(p, vp, o, p_atm, gamma):
+    """mu = P^(1/gamma) V(P): the air mass (4.52) times R T_o / P_o^((gamma-1)/gamma)."""
+    return p ** (1.0 / gamma) * volume_m3(p, vp, o, p_atm)
+
+
+@_jit
+def pressure_from_scaled_mass(c, vp, o, gamma):
+    """Inverse of :func:`scaled_mass` [Pa abs]: closed form in volume phases 1 and 3 of (4.55)
+    (and for a line), safeguarded Newton in phase 2 (as :func:`kernel.chamber_pressure_from_mass`)."""
+    if c <= 0.0:
+        return 0.0
+    v_o1 = vp[o, V_VO1]
+    if c <= vp[o, V_MUT]:
+        return (c / v_o1) ** gamma
+    a_b = vp[o, V_AB]
+    if c >= vp[o, V_MUC]:
+        return (c / (v_o1 + a_b * vp[o, V_XBMAX])) ** gamma
+    inv_g = 1.0 / gamma
+    p_t = vp[o, V_PT]
+    p_c = vp[o, V_PC]
+    mu_t = vp[o, V_MUT]
+    mu_c = vp[o, V_MUC]
+    slope = a_b * a_b / vp[o, V_KB]
+    lo = p_t
+    hi = p_c
+    p = p_t + (p_c - p_t) * (c - mu_t) / (mu_c - mu_t)
+    for _ in range(50):
+        pw = p ** inv_g
+        v = v_o1 + slope * (p - p_t)
+        h = pw * v - c
+        if h == 0.0:
+            return p
+        if h > 0.0:
+            hi = p
+        else:
+            lo = p
+        p_new = p - h / (pw * v * inv_g / p + pw * slope)
+        if abs(p_new - p) <= 1e-12 * p:
+            return p_new
+        if p_new <= lo or p_new >= hi:
+            p_new = 0.5 * (lo + hi)
+        p = p_new
+    return p
+
+
+@_jit
+def relay_piston(p_c, p_d, kp, v, p_atm):
+    """Unbounded (inlet, exhaust) openings [m] of a relay-type piston, (4.35)/(4.37) gauge form.
+
+    ``p_c`` control pressure above the piston, ``p_d`` delivery under it [Pa abs]. A relay
+    valve (kind 2) below its crack pressure keeps the inlet shut (its piston does not reach the
+    inlet valve); a negative opening is a closed port.
+    """
+    area = kp[v, K_APIST]
+    x_in = ((p_c - p_d) * area - kp[v, K_FOFF]) / kp[v, K_KAPP] - kp[v, K_XST]
+    if kp[v, K_KIND] == VALVE_RELAY and p_c - p_atm < kp[v, K_CRACK]:
+        x_in = -1.0
+    x_ex = ((p_d - p_c) * area - kp[v, K_FEX]) / kp[v, K_KEX]
+    return x_in, x_ex
+
+
+@_jit
+def _delivery_means(p, out_ptr, out_idx, pd):
+    for v in range(pd.shape[0]):
+        s = 0.0
+        a = out_ptr[v]
+        b = out_ptr[v + 1]
+        for j in range(a, b):
+            s += p[out_idx[j]]
+        pd[v] = s / (b - a) if b > a else 0.0
+
+
+@_jit
+def valve_openings(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, kp, out_ptr, out_idx,
+                   pd, ps, x_in, x_ex):
+    """Delivery pressure (mean of outputs), supply and unbounded openings of every valve."""
+    p_atm = prm[P_ATM]
+    _delivery_means(p, out_ptr, out_idx, pd)
+    for v in range(kp.shape[0]):
+        ps[v] = p_res[v] if kp[v, K_VRES] > 0.0 else p_sup
+        kind = kp[v, K_KIND]
+        if kind == VALVE_TREADLE:
+            a, b, _c, _d, _e = treadle_valve(pd[v], pd[v], ps[v], f_p, x_p, x_pe_ref, prm)
+            x_in[v] = a
+            x_ex[v] = b
+        else:
+            if kind == VALVE_FOLLOWER:
+                p_c = pd[int(kp[v, K_CTRL])]
+            else:
+                p_c = ctrl[v]
+            a, b = relay_piston(p_c, pd[v], kp, v, p_atm)
+            x_in[v] = a
+            x_ex[v] = b
+
+
+@_jit
+def stage_flows(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, vp, kp, out_ptr, out_idx,
+                wk, kv, kr, vflow, kflow):
+    """Net mass flows [kg/s] into every volume (``kv``) and reservoir (``kr``) at one stage.
+
+    ``vflow[F_IN/F_EX/F_LEAK, o]`` receive the port flows of each volume (positive into it),
+    ``kflow[0, v]`` a valve's charge flow into its reservoir, ``kflow[1, v]`` its bounded inlet
+    lift and ``kflow[2, v]`` its bounded exhaust lift. ``wk`` is a work array (5, n_valve).
+    """
+    pd = wk[0]
+    ps = wk[1]
+    x_in = wk[2]
+    x_ex = wk[3]
+    valve_openings(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, kp, out_ptr, out_idx,
+                   pd, ps, x_in, x_ex)
+    c_d = prm[C_D]
+    gamma = prm[GAMMA]
+    r_gas = prm[R_GAS]
+    crit = prm[CRIT]
+    choked = prm[CHOKED]
+    p_atm = prm[P_ATM]
+    t_o = prm[T_O]
+    t_atm = prm[T_ATM]
+    for v in range(kp.shape[0]):
+        lift_in = _bounded(x_in[v], kp[v, K_LIN])
+        lift_ex = 0.0 if lift_in > 0.0 else _bounded(x_ex[v], kp[v, K_LEX])
+        kflow[1, v] = lift_in
+        kflow[2, v] = lift_ex
+        kr[v] = 0.0
+        kflow[0, v] = 0.0
+        if kp[v, K_VRES] > 0.0:
+            m_chg = _nozzle(p_res[v], p_sup, t_o, kp[v, K_ACHG], c_d, gamma, r_gas, crit,
+                            choked)
+            kflow[0, v] = m_chg
+            kr[v] = m_chg
+    for o in range(vp.shape[0]):
+        v = int(vp[o, V_VALVE])
+        area_scale = 2.0 * math.pi * kp[v, K_AFAC] * vp[o, V_SCALE]
+        m_in = _nozzle(p[o], ps[v], t_o, area_scale * kp[v, K_RIN] * kflow[1, v], c_d, gamma,
+                       r_gas, crit, choked)
+        m_ex = _nozzle(p[o], p_atm, t_atm, area_scale * kp[v, K_REX] * kflow[2, v], c_d,
+                       gamma, r_gas, crit, choked)
+        m_leak = _nozzle(p[o], p_atm, t_atm, vp[o, V_LEAK], c_d, gamma, r_gas, crit, choked)
+        vflow[F_IN, o] = m_in
+        vflow[F_EX, o] = m_ex
+        vflow[F_LEAK, o] = m_leak
+        kv[o] = m_in + m_ex + m_leak
+        if kp[v, K_VRES] > 0.0:
+            kr[v] -= m_in
+
+
+#: Row count of the per-volume work array of :func:`rk4_step`.
+N_WORK_V = 11
+#: Row count of the per-valve work array of :func:`rk4_step`.
+N_WORK_K = 13
+
+
+@_jit
+def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, out_idx,
+             vflow, kflow, wv, wk):
+    """Advance the vehicle in place by one classical RK4 step of ``dt`` [s], inputs held.
+
+    ``p`` volume pressures, ``p_res`` valve reservoir pressures [Pa abs], ``disc`` discrete
+    state (``D_*``), ``hist`` control-line history (n_valve, L). ``vflow`` (3, n_vol) and
+    ``kflow`` (3, n_valve) end holding the RK4-weighted (1, 2, 2, 1)/6 means of the stage
+    flows, so that a flow times ``dt`` is the mass that crossed the port in the step.
+    ``wv`` (N_WORK_V, n_vol) and ``wk`` (N_WORK_K, n_valve) are work arrays.
+    """
+    n_vol = vp.shape[0]
+    n_k = kp.shape[0]
+    p_atm = prm[P_ATM]
+    gamma = prm[GAMMA]
+    kexp = (gamma - 1.0) / gamma
+    r_gas = prm[R_GAS]
+    p0 = wv[0]
+    mu0 = wv[1]
+    sc = wv[2]
+    lo = wv[3]
+    hi = wv[4]
+    kv = wv[5]
+    acc = wv[6]
+    f_in_acc = wv[7]
+    f_ex_acc = wv[8]
+    f_lk_acc = wv[9]
+    p_stage = wv[10]
+    pr0 = wk[5]
+    kr = wk[6]
+    accr = wk[7]
+    krk = wk[8]
+    ctrl = wk[9]
+    lin_acc = wk[10]
+    lex_acc = wk[11]
+    pr_stage = wk[12]
+    head = int(disc[D_HEAD])
+    L = hist.shape[1]
+    for v in range(n_k):
+        d = int(kp[v, K_DELAY])
+        ctrl[v] = hist[v, (head - d) % L] if kp[v, K_KIND] == VALVE_RELAY else 0.0
+    x_pe = disc[D_XPE]
+    # step start: openings fix each volume's thermal reference and the clamps
+    valve_openings(p, p_res, p_sup, f_p, x_p, x_pe, ctrl, prm, kp, out_ptr, out_idx,
+                   wk[0], wk[1], wk[2], wk[3])
+    for o in range(n_vol):
+        v = int(vp[o, V_VALVE])
+        ps_o = wk[1, v]
+        exhausting = wk[2, v] <= 0.0 and wk[3, v] > 0.0
+        if exhausting:
+            po = p_atm
+            to = prm[T_ATM]
+        else:
+            po = ps_o
+            to = prm[T_O]
+        sc[o] = r_gas * to / po ** kexp
+        p0[o] = p[o]
+        mu0[o] = scaled_mass(p[o], vp, o, p_atm, gamma)
+        lo[o] = min(p_atm, p[o])
+        hi[o] = max(ps_o, p[o])
+        acc[o] = 0.0
+        f_in_acc[o] = 0.0
+        f_ex_acc[o] = 0.0
+        f_lk_acc[o] = 0.0
+    for v in range(n_k):
+        pr0[v] = p_res[v]
+        accr[v] = 0.0
+        krk[v] = 0.0
+        lin_acc[v] = 0.0
+        lex_acc[v] = 0.0
+    for stage in range(4):
+        if stage == 0:
+            h = 0.0
+            w = 1.0
+        elif stage < 3:
+            h = 0.5 * dt
+            w = 2.0
+        else:
+            h = dt
+            w = 1.0
+        for o in range(n_vol):
+            if stage == 0:
+                p_stage[o] = p0[o]
+            else:
+                p_stage[o] = _clamp(pressure_from_scaled_mass(mu0[o] + h * sc[o] * kv[o],
+                                                              vp, o, gamma), lo[o], hi[o])
+        for v in range(n_k):
+            if stage == 0 or kp[v, K_VRES] <= 0.0:
+                pr_stage[v] = pr0[v]
+            else:
+                krr = r_gas * prm[T_RES] / kp[v, K_VRES]
+                pr_stage[v] = _clamp(pr0[v] + h * krr * kr[v], min(p_atm, pr0[v]),
+                                     max(p_sup, pr0[v]))
+        stage_flows(p_stage, pr_stage, p_sup, f_p, x_p, x_pe, ctrl, prm, vp, kp, out_ptr,
+                    out_idx, wk, kv, kr, vflow, kflow)
+        for o in range(n_vol):
+            acc[o] += w * kv[o]
+            f_in_acc[o] += w * vflow[F_IN, o]
+            f_ex_acc[o] += w * vflow[F_EX, o]
+            f_lk_acc[o] += w * vflow[F_LEAK, o]
+        for v in range(n_k):
+            accr[v] += w * kr[v]
+            krk[v] += w * kflow[0, v]
+            lin_acc[v] += w * kflow[1, v]
+            lex_acc[v] += w * kflow[2, v]
+    for o in range(n_vol):
+        vflow[F_IN, o] = f_in_acc[o] / 6.0
+        vflow[F_EX, o] = f_ex_acc[o] / 6.0
+        vflow[F_LEAK, o] = f_lk_acc[o] / 6.0
+        p[o] = _clamp(pressure_from_scaled_mass(mu0[o] + dt / 6.0 * sc[o] * acc[o], vp, o,
+                                                gamma), lo[o], hi[o])
+    for v in range(n_k):
+        kflow[0, v] = krk[v] / 6.0
+        kflow[1, v] = lin_acc[v] / 6.0
+        kflow[2, v] = lex_acc[v] / 6.0
+        if kp[v, K_VRES] > 0.0:
+            krr = r_gas * prm[T_RES] / kp[v, K_VRES]
+            p_res[v] = _clamp(pr0[v] + dt / 6.0 * krr * accr[v], min(p_atm, pr0[v]),
+                              max(p_sup, pr0[v]))
+    # discrete states from the end-of-step pressures
+    valve_openings(p, p_res, p_sup, f_p, x_p, x_pe, ctrl, prm, kp, out_ptr, out_idx,
+                   wk[0], wk[1], wk[2], wk[3])
+    for v in range(n_k):
+        ph = _phase(wk[2, v], wk[3, v])
+        disc[D_PHASE0 + v] = ph
+        if v == 0 and ph != PHASE_EXHAUST:
+            disc[D_XPE] = x_p
+    head = (head + 1) % L
+    disc[D_HEAD] = head
+    for v in range(n_k):
+        if kp[v, K_KIND] == VALVE_RELAY:
+            hist[v, head] = p[int(kp[v, K_CTRL])]
+
+
+@_jit
+def advance(p, p_res, disc, hist, f_p, x_p, p_sup, t_span, dt, prm, vp, kp, out_ptr,
+            out_idx, vflow, kflow, mass):
+    """Advance by ``t_span`` [s] in RK4 steps of ``dt`` with inputs held, plus one shorter step
+    for the remainder (as :func:`kernel.advance`). ``mass`` (4, n) accumulates the port masses
+    [kg]: rows inlet, exhaust, leak per volume (n >= n_vol) and row 3 the reservoir charge per
+    valve. Returns the number of steps."""
+    n_full = int(math.floor(t_span / dt + 1e-9))
+    rem = t_span - n_full * dt
+    n_vol = vp.shape[0]
+    n_k = kp.shape[0]
+    wv = np.empty((N_WORK_V, n_vol))
+    wk = np.empty((N_WORK_K, n_k))
+    steps = 0
+    for i in range(n_full + 1):
+        h = dt
+        if i == n_full:
+            if rem <= 1e-9 * dt:
+                break
+            h = rem
+        rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, h, prm, vp, kp, out_ptr, out_idx,
+                 vflow, kflow, wv, wk)
+        for o in range(n_vol):
+            mass[0, o] += vflow[F_IN, o] * h
+            mass[1, o] += vflow[F_EX, o] * h
+            mass[2, o] += vflow[F_LEAK, o] * h
+        for v in range(n_k):
+            mass[3, v] += kflow[0, v] * h
+        steps += 1
+    return steps
+
+
+@_jit
+def simulate_series(p, p_res, disc, hist, t_s, f_p_n, x_p_m, p_sup_pa, dt, prm, vp, kp,
+                    out_ptr, out_idx, vflow, kflow, mass, out_p, out_x, out_res, out_phase):
+    """Run the vehicle over sampled inputs (zero-order hold between samples).
+
+    Row i of the outputs is the vehicle at ``t_s[i]`` after the inputs of row i-1 were held
+    over [t_s[i-1], t_s[i]]: ``out_p`` volume pressures [Pa abs], ``out_x`` push-rod strokes
+    [m] (4.58), ``out_res`` valve supply pressures [Pa abs] (reservoir or the input),
+    ``out_phase`` valve phases. Returns the number of RK4 steps.
+    """
+    n = t_s.shape[0]
+    n_vol = vp.shape[0]
+    n_k = kp.shape[0]
+    p_atm = prm[P_ATM]
+    steps = 0
+    for i in range(n):
+        if i > 0:
+            steps += advance(p, p_res, disc, hist, f_p_n[i - 1], x_p_m[i - 1],
+                             p_sup_pa[i - 1], t_s[i] - t_s[i - 1], dt, prm, vp, kp, out_ptr,
+                             out_idx, vflow, kflow, mass)
+        for o in range(n_vol):
+            out_p[i, o] = p[o]
+            out_x[i, o] = pushrod_stroke(p[o], vp, o, p_atm)
+        for v in range(n_k):
+            out_res[i, v] = p_res[v] if kp[v, K_VRES] > 0.0 else p_sup_pa[i]
+            out_phase[i, v] = disc[D_PHASE0 + v]
+    return steps
+
+
+__all__ = [
+    "D_HEAD", "D_PHASE0", "D_XPE", "K_ACHG", "K_AFAC", "K_APIST", "K_CRACK", "K_CTRL",
+    "K_DELAY", "K_FEX", "K_FOFF", "K_KAPP", "K_KEX", "K_KIND", "K_LEX", "K_LIN", "K_REX",
+    "K_RIN", "K_VRES", "K_XST", "N_KCOL", "N_VCOL", "PHASE_HOLD", "VALVE_COLUMNS",
+    "VALVE_FOLLOWER", "VALVE_RELAY", "VALVE_TREADLE", "VOLUME_CHAMBER", "VOLUME_COLUMNS",
+    "VOLUME_LINE", "advance", "fill_volume_derived", "pressure_from_scaled_mass",
+    "pushrod_stroke", "relay_piston", "rk4_step", "scaled_mass", "simulate_series",
+    "stage_flows", "valve_openings", "volume_m3",
+]
