@@ -58,6 +58,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
+from airbrake_diag.canbus.dm1 import dm1_frames
+from airbrake_diag.canbus.j1939_node import J1939Node, is_node_frame, load_node_config
 from airbrake_diag.diagnostics.dm1_broadcast import (
     BAM_PACKET_SPACING_S,
     Dm1Broadcaster,
@@ -116,6 +118,9 @@ DAEMON_EVENT_KINDS = {
     "pipeline_error": "Pipeline.step raised on a frame (counted; the frame is still logged)",
     "diagnostics_error": "the diagnostics stage raised on a record batch (counted)",
     "dm1_send_failed": "sending a DM1 frame failed (counted)",
+    "address_claimed": "the J1939 node holds its source address (250 ms unopposed)",
+    "address_lost": "a node with a lower NAME claimed our address; we claim another",
+    "cannot_claim": "no address left: Cannot Claim sent, DM1 no longer transmitted",
 }
 
 #: Events printed to stderr, with whether they raise or clear a condition.
@@ -125,8 +130,13 @@ NOTEWORTHY = {
     "bus_error": "raised", "bus_open_failed": "raised", "reconnect": "cleared",
     "bus_open": "event", "queue_overflow": "raised", "time_jump_back": "event",
     "pipeline_error": "raised", "diagnostics_error": "raised", "dm1_send_failed": "raised",
+    "address_claimed": "event", "address_lost": "raised", "cannot_claim": "raised",
 }
 
+#: Address Claimed / Request frames the pipeline may queue for the J1939 node.
+NODE_QUEUE_FRAMES = 256
+#: The DM1 thread looks at the node's input at least this often [s].
+NODE_POLL_S = 0.01
 #: Kernel receive buffer asked for on a SocketCAN socket [bytes] (capped by rmem_max).
 SOCKET_RCVBUF_BYTES = 4 << 20
 #: ``IFF_UP`` in /sys/class/net/*/flags (linux/if.h).
@@ -322,6 +332,8 @@ class DaemonStats:
     fault_edges: int = 0
     dm1_frames_sent: int = 0
     dm1_not_sent: int = 0
+    j1939_frames_sent: int = 0
+    node_frames_dropped: int = 0
     stream_errors: int = 0
     watchdog_pings: int = 0
     latency: LatencyWindow = field(default_factory=LatencyWindow)
@@ -441,6 +453,11 @@ class Daemon:
             raise ConfigError("DM1 broadcast needs the diagnostics stage")
         self._dm1 = (Dm1Broadcaster(vehicle.diagnostics.dm1_source_address)
                      if send_dm1 else None)
+        #: The J1939-81 node that claims our address before any DM1 (None without DM1).
+        self.node = (J1939Node(load_node_config(), vehicle.diagnostics.dm1_source_address,
+                               dm1_frames=self._current_dm1_frames) if send_dm1 else None)
+        self._node_in: queue.Queue = queue.Queue(maxsize=NODE_QUEUE_FRAMES)
+        self._last_dm1: Dm1Message | None = None
         self._dm1_queue: queue.Queue = queue.Queue(maxsize=4)
         self._diag_in: queue.Queue = queue.Queue(maxsize=DIAG_QUEUE_BATCHES)
         self._bus: Any = None
@@ -682,6 +699,7 @@ class Daemon:
     def _pipeline_loop(self) -> None:
         frames = self._frames
         diagnose = self.diagnostics is not None
+        node_watch = self.node is not None
         step = self.pipeline.step
         stats = self.stats
         latency = stats.latency
@@ -710,6 +728,8 @@ class Daemon:
                 while self._events:
                     batch.append([self._events.popleft()])
                 for rx_ns, frame in items:
+                    if node_watch and frame.is_extended and is_node_frame(frame.arbitration_id):
+                        self._node_put(frame)
                     try:
                         records = step(frame)
                     except Exception as exc:  # noqa: BLE001 - one bad frame must not stop us
@@ -881,33 +901,98 @@ class Daemon:
 
     # ------------------------------------------------------------ DM1 thread
     def _dm1_loop(self) -> None:
-        """Send each due DM1 (a BAM's TP.DT packets 50 ms apart) while the bus is open."""
+        """The J1939 node and the DM1 sender: claim the address once the bus is open (again
+        after a reconnect), answer Address Claimed and Request frames handed over by the
+        pipeline thread, and send each due DM1 (a BAM's TP.DT packets 50 ms apart) only while
+        the address is ours: a DM1 due during the 250 ms claim goes out when it holds; after
+        Cannot Claim nothing more is sent (counted as dm1_not_sent)."""
+        node = self.node
+        bus_seen = None
+        pending: Dm1Message | None = None
+        while not (self._stop_requested and self._rx_done):
+            now = time.monotonic_ns()
+            bus = self._bus
+            if bus is not None and bus is not bus_seen and not self._stop_requested:
+                bus_seen = bus   # a new open: claim (again: a reconnected node re-claims)
+                self._node_send(node.reclaim(now) if node.state != "idle"
+                                else node.start(now))
+            while True:
+                try:
+                    t_mono, aid, data = self._node_in.get_nowait()
+                except queue.Empty:
+                    break
+                self._node_send(node.on_frame(t_mono, aid, data))
+            self._node_send(node.poll(time.monotonic_ns()))
+            self._node_events()
+            try:
+                msg = self._dm1_queue.get(timeout=NODE_POLL_S)
+            except queue.Empty:
+                msg = None
+            if msg is not None:
+                self._last_dm1 = msg
+                pending = msg
+            if pending is None:
+                continue
+            if node.state == "cannot_claim":
+                self.stats.dm1_not_sent += len(pending.frames)
+                pending = None
+            elif node.can_transmit:
+                frames, pending = node.readdress(pending.frames), None
+                self._send_frames(frames, dm1=True)
+
+    def _node_send(self, frames: list) -> None:
+        """Address Claimed / NACK / DM1-on-request frames of the node, sent now."""
+        if frames:
+            self._send_frames(frames, dm1=False)
+
+    def _node_events(self) -> None:
+        node = self.node
+        while node.events:
+            ev = node.events.pop(0)
+            self._emit(ev.kind, "j1939", ev.detail)
+
+    def _send_frames(self, frames: list, dm1: bool) -> None:
+        """Send ``frames`` in order, a TP.DT packet 50 ms after the frame before it."""
         import can
 
-        while not (self._stop_requested and self._rx_done):
-            try:
-                msg = self._dm1_queue.get(timeout=0.2)
-            except queue.Empty:
+        for k, (arbitration_id, data) in enumerate(frames):
+            if k > 0 and (arbitration_id >> 16) & 0xFF == 0xEB:
+                self._sleep(BAM_PACKET_SPACING_S)
+            if self._stop_requested:
+                break   # stopping: the bus is closing; nothing more goes out
+            bus = self._bus
+            if bus is None:   # between a bus error and the reconnect
+                if dm1:
+                    self.stats.dm1_not_sent += 1
                 continue
-            for k, (arbitration_id, data) in enumerate(msg.frames):
-                if k > 0:
-                    self._sleep(BAM_PACKET_SPACING_S)
-                if self._stop_requested:
-                    break   # stopping: the bus is closing; nothing more goes out
-                bus = self._bus
-                if bus is None:   # between a bus error and the reconnect
-                    self.stats.dm1_not_sent += 1
-                    continue
-                try:
-                    bus.send(can.Message(arbitration_id=arbitration_id, data=data,
-                                         is_extended_id=True), timeout=0.1)
+            try:
+                bus.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                     is_extended_id=True), timeout=0.1)
+                if dm1:
                     self.stats.dm1_frames_sent += 1
-                except Exception as exc:  # noqa: BLE001 - never die on bus trouble
+                else:
+                    self.stats.j1939_frames_sent += 1
+            except Exception as exc:  # noqa: BLE001 - never die on bus trouble
+                if dm1:
                     self.stats.dm1_not_sent += 1
-                    now = time.monotonic()
-                    if now - self._last_dm1_error >= PIPELINE_ERROR_REPORT_PERIOD_S:
-                        self._last_dm1_error = now
-                        self._emit("dm1_send_failed", "dm1", _describe(exc))
+                now = time.monotonic()
+                if now - self._last_dm1_error >= PIPELINE_ERROR_REPORT_PERIOD_S:
+                    self._last_dm1_error = now
+                    self._emit("dm1_send_failed", "dm1", _describe(exc))
+
+    def _node_put(self, frame: RawFrame) -> None:
+        """An Address Claimed or Request frame to the node (never blocks the pipeline)."""
+        try:
+            self._node_in.put_nowait((time.monotonic_ns(), frame.arbitration_id, frame.data))
+        except queue.Full:
+            self.stats.node_frames_dropped += 1
+
+    def _current_dm1_frames(self) -> list:
+        """What a Request for DM1 is answered with: the last DM1, else one with no fault."""
+        msg = self._last_dm1
+        if msg is not None:
+            return msg.frames
+        return dm1_frames([], self.node.address, amber=False, red=False)
 
     def _print_noteworthy(self, records: list) -> None:
         """Print the noteworthy events among ``records``; count the model estimates."""

@@ -186,10 +186,13 @@ def test_a_pushrod_fault_is_printed_logged_and_broadcast_as_dm1(run, pushrod_fra
     s = r.daemon.summary()
     assert s["frames_dropped"] == 0 and s["diagnostics_dropped"] == 0
     assert s["diagnostics_errors"] == 0 and s["dm1_not_sent"] == 0
-    assert s["dm1_frames_sent"] == len(r.listener.from_address(sa)) > 0
+    assert s["dm1_frames_sent"] + s["j1939_frames_sent"] == len(r.listener.from_address(sa))
+    assert s["dm1_frames_sent"] > 0 and s["j1939_frames_sent"] == 1
 
-    # every frame we sent is DM1 or its transport, from our address, and decodes
+    # the J1939-81 address claim first, then only DM1 or its transport, from our address
     ours = r.listener.from_address(sa)
+    assert j1939.parse_id(ours[0].arbitration_id).pgn == 0xEE00
+    ours = ours[1:]
     assert {j1939.parse_id(m.arbitration_id).pgn for m in ours} <= {
         j1939.PGN_DM1, j1939.PGN_TP_CM, j1939.PGN_TP_DT}
     assert all(m.is_extended_id for m in ours)
