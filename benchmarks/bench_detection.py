@@ -23,6 +23,14 @@ with every Table I value of the valve and chamber perturbed by up to 5 % (its ow
 * flow-area restrictions 0.3 to 0.8;
 * FMVSS 121 timing verdicts of every judged application against the verdicts the same
   criteria give on the plant's true (noise-free) chamber pressure.
+
+and a second matrix whose plant is NOT our model (``--trucks`` runs only it and rewrites only
+its section of ``docs/detection.md``): trucks drawn by ``airbrake_diag.sim.truck.random_truck``
+(their own hose volume and orifice, transport delay, spring, valve lift and flow, push-rod
+friction drawn per application; issue 9 item 6), each with healthy inspection sequences,
+push rods out of adjustment (25-64 mm) and leaks (1-20 psi/min, reservoir supply), every run
+diagnosed twice: *uncommissioned* (Table I) and *commissioned* on a separate healthy log of
+the same truck (``commissioning.commission_frames``, stated stroke = the truck's).
 """
 
 from __future__ import annotations
@@ -54,6 +62,7 @@ from airbrake_diag.sim.faults import FaultSpec, apply_to_params  # noqa: E402
 from airbrake_diag.sim.frames import simulate_frames  # noqa: E402
 from airbrake_diag.sim.scenarios import partial, periodic, snap_cycles  # noqa: E402
 from airbrake_diag.sim.sensors import SensorSpec  # noqa: E402
+from airbrake_diag.sim.truck import random_truck, simulate_truck_frames  # noqa: E402
 from airbrake_diag.units import PSI_PA  # noqa: E402
 from airbrake_diag.vehicle import load_vehicle  # noqa: E402
 
@@ -211,7 +220,7 @@ def run_case(case: Case) -> dict:
             "min_supply_psig": min_supply_kpa / PSI_KPA,
             "cpu_diag_s": cpu_diag, "frames": len(bus.frames),
             "edges": [{"code": e.code, "raised": e.raised, "t_s": (e.t_ns - t0) * 1e-9,
-                       "detail": e.detail} for e in edges],
+                       "severity": e.severity, "detail": e.detail} for e in edges],
             "applications": apps, "estimates": est}
 
 
@@ -493,9 +502,374 @@ NOTES = """\
 """
 
 
+# ------------------------------------------------------------------ trucks that are not our model
+TRUCK_STROKES_MM = (25.4, 32.0, 38.0, 44.5, 50.8, 57.2, 63.5)
+TRUCK_LEAKS_PSI_MIN = (1.0, 2.0, 4.0, 6.0, 10.0, 20.0)
+TRUCK_SUPPLIES_PSIG = (70.0, 80.0, 90.0, 100.0)
+#: Marks the trucks section in docs/detection.md, which ``--trucks`` rewrites alone.
+TRUCKS_BEGIN = "<!-- trucks: begin (bench_detection.py --trucks rewrites this section) -->"
+TRUCKS_END = "<!-- trucks: end -->"
+
+
+@dataclass(frozen=True)
+class TruckRun:
+    """One run on a drawn truck: healthy, a push-rod stroke at contact, or a leak."""
+
+    group: str                 # truck_healthy | truck_stroke | truck_leak
+    supply_psig: float
+    seed: int
+    stroke_mm: float | None = None
+    leak_psi_min: float = 0.0
+    cycles: int = 5
+
+
+@dataclass(frozen=True)
+class TruckTask:
+    """Every run of one drawn truck (one worker task: the truck is commissioned once)."""
+
+    truck_seed: int
+    runs: tuple[TruckRun, ...]
+    commission_cycles: int = 5
+
+
+def build_truck_tasks(quick: bool) -> list[TruckTask]:
+    """24 trucks x (8 healthy inspection sequences + 3 strokes + 1 leak); ``quick``: 2 trucks,
+    one of each kind, three applications."""
+    if quick:
+        return [TruckTask(9001, (TruckRun("truck_healthy", 90.0, 9101, cycles=3),
+                                 TruckRun("truck_stroke", 100.0, 9102, stroke_mm=57.2,
+                                          cycles=3)), commission_cycles=3),
+                TruckTask(9002, (TruckRun("truck_leak", 90.0, 9103, leak_psi_min=6.0,
+                                          cycles=3),), commission_cycles=3)]
+    tasks = []
+    seed = 20000
+    k_stroke = 0
+    for n in range(24):
+        runs = []
+        for j in range(8):
+            seed += 1
+            runs.append(TruckRun("truck_healthy", TRUCK_SUPPLIES_PSIG[(n + j) % 4], seed))
+        for _ in range(3):
+            seed += 1
+            runs.append(TruckRun("truck_stroke", TRUCK_SUPPLIES_PSIG[k_stroke % 4], seed,
+                                 stroke_mm=TRUCK_STROKES_MM[k_stroke % len(TRUCK_STROKES_MM)]))
+            k_stroke += 1
+        seed += 1
+        runs.append(TruckRun("truck_leak", TRUCK_SUPPLIES_PSIG[n % 4], seed,
+                             leak_psi_min=TRUCK_LEAKS_PSI_MIN[n % len(TRUCK_LEAKS_PSI_MIN)]))
+        tasks.append(TruckTask(30000 + n, tuple(runs)))
+    return tasks
+
+
+def _reservoir_truck(truck, supply_psig: float):
+    from dataclasses import replace as dc_replace
+
+    return dc_replace(truck, supply=dc_replace(
+        truck.supply, mode="reservoir", compressor_enabled=False,
+        reservoir_initial_pa=truck.flow.p_atm_pa + supply_psig * PSI_PA))
+
+
+def _diagnose(vehicle, bus, diags: dict) -> tuple[dict, float]:
+    """One pipeline pass, every Diagnostics in ``diags`` fed the same records: per column
+    (edges, reports, estimates) and the lowest supply seen [kPa]."""
+    pipeline = Pipeline(vehicle)
+    out = {name: ([], []) for name in diags}
+    min_supply_kpa = math.inf
+    for frame in bus.frames:
+        records = pipeline.step(frame)
+        for r in records:
+            if type(r) is PressureSample and r.kind == "supply":
+                min_supply_kpa = min(min_supply_kpa, r.pressure_kpa)
+        for name, diag in diags.items():
+            edges, reports = out[name]
+            for r in diag.consume(records):
+                if type(r) is FaultEdge:
+                    edges.append(r)
+                elif type(r) is ApplicationReport:
+                    reports.append(r)
+    for name, diag in diags.items():
+        edges, reports = out[name]
+        for r in diag.finish(bus.frames[-1].t_ns):
+            if type(r) is ApplicationReport:
+                reports.append(r)
+            elif type(r) is FaultEdge:
+                edges.append(r)
+    return out, min_supply_kpa
+
+
+def _column(vehicle, bus, edges, reports, diag) -> dict:
+    chamber = vehicle.chambers[0]
+    t0 = bus.frames[0].t_ns
+    est = diag.estimates().get(chamber.id, {})
+    apps = [{"start_s": (r.application.t_start_ns - t0) * 1e-9,
+             "end_s": (r.application.t_end_ns - t0) * 1e-9,
+             "full": r.application.rapid_apply and r.application.peak_kpa >= 20 * PSI_KPA,
+             "stroke_mm": r.stroke_mm, "fit_stroke_mm": r.fit_stroke_mm,
+             "leak_psi_min": r.leak_psi_min, "flow_scale": r.flow_scale} for r in reports]
+    return {"edges": [{"code": e.code, "raised": e.raised, "t_s": (e.t_ns - t0) * 1e-9,
+                       "severity": e.severity, "detail": e.detail} for e in edges],
+            "applications": apps,
+            "estimates": {k: est.get(k) for k in ("stroke_mm", "leak_psi_min_at_90psi",
+                                                 "flow_scale", "leak_observable", "status")}}
+
+
+def run_truck_task(task: TruckTask) -> list[dict]:
+    """Draw the truck, commission it on its own healthy log, then run and diagnose every run
+    of the task twice (uncommissioned and commissioned). One dict per run."""
+    from airbrake_diag.errors import CommissioningError
+
+    try:
+        from airbrake_diag.diagnostics.commissioning import commission_frames
+    except ImportError:  # the commissioning stage is not in this tree: one column only
+        commission_frames = None
+    vehicle = load_vehicle()
+    chamber = vehicle.chambers[0]
+    base = vehicle.model_for(chamber)
+    truck = random_truck(np.random.default_rng(task.truck_seed), base)
+    healthy_stroke_mm = truck.pushrod_contact_stroke_m * 1e3
+    baseline, refusal = None, None
+    cpu0 = time.process_time()
+    if commission_frames is None:
+        refusal = "commissioning not available"
+    else:
+        inputs = snap_cycles(base, 100.0, cycles=task.commission_cycles)
+        bus = simulate_truck_frames(vehicle, inputs, _reservoir_truck(truck, 100.0),
+                                    SensorSpec(noise_std=0.3), seed=task.truck_seed)
+        try:
+            baseline = commission_frames(vehicle, bus.frames,
+                                         stated_stroke_mm={chamber.id: healthy_stroke_mm})
+        except CommissioningError as exc:
+            refusal = str(exc)
+    cpu_commission = time.process_time() - cpu0
+    out = []
+    for run in task.runs:
+        cpu0 = time.process_time()
+        plant = _reservoir_truck(truck, run.supply_psig).with_faults(
+            pushrod_contact_stroke_m=None if run.stroke_mm is None else run.stroke_mm * 1e-3,
+            leak_psi_per_min=run.leak_psi_min or None)
+        inputs = snap_cycles(base, run.supply_psig, cycles=run.cycles)
+        bus = simulate_truck_frames(vehicle, inputs, plant, SensorSpec(noise_std=0.3),
+                                    seed=run.seed)
+        diags = {"uncommissioned": Diagnostics(vehicle, baseline=None)}
+        if baseline is not None:
+            diags["commissioned"] = Diagnostics(vehicle, baseline=baseline)
+        cols, min_supply_kpa = _diagnose(vehicle, bus, diags)
+        duration = (bus.frames[-1].t_ns - bus.frames[0].t_ns) * 1e-9
+        case = asdict(run) | {"truck_seed": task.truck_seed,
+                              "stroke_mm": run.stroke_mm or healthy_stroke_mm}
+        out.append({"case": case, "truck": plant.describe(), "duration_s": duration,
+                    "min_supply_psig": min_supply_kpa / PSI_KPA,
+                    "commission_refused": refusal, "cpu_commission_s": cpu_commission,
+                    "cpu_s": time.process_time() - cpu0,
+                    "columns": {name: _column(vehicle, bus, *cols[name], diags[name])
+                                for name in diags}})
+    return out
+
+
+def _as_result(r: dict, column: str) -> dict | None:
+    col = r["columns"].get(column)
+    if col is None:
+        return None
+    return {"case": r["case"], "min_supply_psig": r["min_supply_psig"], **col}
+
+
+def aggregate_trucks(results: list[dict]) -> dict:
+    """Per column: false alarms on healthy trucks (all, and red), stroke error and push-rod
+    detection, leak detection."""
+    out: dict = {"trucks": len({r["case"]["truck_seed"] for r in results}),
+                 "refused": sorted({(r["case"]["truck_seed"], r["commission_refused"])
+                                    for r in results if r["commission_refused"]})}
+    for column in ("uncommissioned", "commissioned"):
+        rs = [x for x in (_as_result(r, column) for r in results) if x is not None]
+        by = defaultdict(list)
+        for r in rs:
+            by[r["case"]["group"]].append(r)
+        healthy = by["truck_healthy"]
+        hours = sum(r["duration_s"] for r in results if r["case"]["group"] == "truck_healthy"
+                    and column in r["columns"]) / 3600.0
+        alarms = Counter(e["code"] for r in healthy for e in r["edges"]
+                         if e["raised"] and _unexpected(r, e["code"]))
+        red = Counter(e["code"] for r in healthy for e in r["edges"]
+                      if e["raised"] and e.get("severity") == "red"
+                      and _unexpected(r, e["code"]))
+        col: dict = {"runs": len(rs), "healthy_runs": len(healthy), "hours": hours,
+                     "alarms": dict(alarms), "red_alarms": dict(red)}
+        rows = []
+        for s in TRUCK_STROKES_MM:
+            srs = [r for r in by["truck_stroke"] if abs(r["case"]["stroke_mm"] - s) < 1e-6]
+            if not srs:
+                continue
+            flagged = [r for r in srs if _raised(r, "PUSHROD_OUT_OF_ADJUSTMENT")]
+            lat = [_latency(r, _raised(r, "PUSHROD_OUT_OF_ADJUSTMENT")) for r in flagged]
+            errs = [(r["estimates"]["stroke_mm"] if r["estimates"]["stroke_mm"] is not None
+                     else math.nan) - s for r in srs]
+            other = Counter(e["code"] for r in srs for e in r["edges"]
+                            if e["raised"] and e["code"] != "PUSHROD_OUT_OF_ADJUSTMENT"
+                            and _unexpected(r, e["code"]))
+            rows.append({"stroke_mm": s, "runs": len(srs), "flagged": len(flagged),
+                         "max_apps": max((n for n, _ in lat), default=None),
+                         "rms_err_mm": float(np.sqrt(np.nanmean(np.square(errs)))),
+                         "max_abs_err_mm": float(np.nanmax(np.abs(errs))),
+                         "no_estimate": int(np.sum(np.isnan(errs))), "other": dict(other)})
+        col["stroke_rows"] = rows
+        errs = [(r["estimates"]["stroke_mm"] if r["estimates"]["stroke_mm"] is not None
+                 else math.nan) - r["case"]["stroke_mm"] for r in by["truck_stroke"]]
+        col["stroke_rms_mm"] = (float(np.sqrt(np.nanmean(np.square(errs)))) if errs
+                                else math.nan)
+        col["stroke_missing"] = int(np.sum(np.isnan(errs))) if errs else 0
+        rows = []
+        for size in TRUCK_LEAKS_PSI_MIN:
+            lrs = [r for r in by["truck_leak"] if r["case"]["leak_psi_min"] == size]
+            if not lrs:
+                continue
+            flagged = [r for r in lrs if _raised(r, "LEAK")]
+            lat = [_latency(r, _raised(r, "LEAK")) for r in flagged]
+            est = [r["estimates"]["leak_psi_min_at_90psi"] for r in lrs]
+            est = [math.nan if e is None else e for e in est]
+            other = Counter(e["code"] for r in lrs for e in r["edges"]
+                            if e["raised"] and e["code"] != "LEAK" and _unexpected(r, e["code"]))
+            rows.append({"leak_psi_min": size, "runs": len(lrs), "flagged": len(flagged),
+                         "max_apps": max((n for n, _ in lat), default=None),
+                         "mean_est": float(np.nanmean(est)) if est else math.nan,
+                         "other": dict(other)})
+        col["leak_rows"] = rows
+        out[column] = col
+    out["cpu_s"] = sum(r["cpu_s"] for r in results)
+    out["log_s"] = sum(r["duration_s"] for r in results)
+    return out
+
+
+def _targets_trucks(col: dict) -> list[tuple[str, str, bool]]:
+    fa = sum(col["alarms"].values())
+    past = [r for r in col["stroke_rows"] if r["stroke_mm"] >= QUARTER_PAST_MM - 1e-6]
+    ok_past = bool(past) and all(r["flagged"] == r["runs"] and (r["max_apps"] or 99) <= 3
+                                 for r in past)
+    big = [r for r in col["leak_rows"] if r["leak_psi_min"] > 3.0]
+    ok_leak = bool(big) and all(r["flagged"] == r["runs"] and (r["max_apps"] or 99) <= 5
+                                for r in big)
+    return [
+        ("zero false alarms over >= 1 h of healthy trucks",
+         f"{fa} in {col['hours']:.2f} h ({col['healthy_runs']} runs)"
+         + (f": {col['alarms']}" if fa else ""), fa == 0 and col["hours"] >= 1.0),
+        ("stroke error <= 3.8 mm RMS over 25-64 mm (SAE J1953)",
+         f"{_fmt(col['stroke_rms_mm'], '.2f')} mm RMS"
+         + (f" ({col['stroke_missing']} runs without an estimate)"
+            if col["stroke_missing"] else ""),
+         col["stroke_rms_mm"] <= 3.8 and not col["stroke_missing"]),
+        ("strokes >= 1/4 in past the limit flagged within 3 full applications",
+         f"{sum(r['flagged'] for r in past)}/{sum(r['runs'] for r in past)} flagged, at most "
+         f"{max((r['max_apps'] or 0 for r in past), default=0)} applications", ok_past),
+        ("leaks > 3 psi/min flagged within 5 applications",
+         f"{sum(r['flagged'] for r in big)}/{sum(r['runs'] for r in big)} flagged, at most "
+         f"{max((r['max_apps'] or 0 for r in big), default=0)} applications", ok_leak),
+    ]
+
+
+def render_trucks(agg: dict, meta: dict) -> str:
+    un, co = agg["uncommissioned"], agg.get("commissioned")
+    lines = [
+        TRUCKS_BEGIN,
+        "## Trucks that are not our model",
+        "",
+        f"Regenerate this section alone: `.venv/bin/python benchmarks/bench_detection.py "
+        f"--trucks`. Measured {meta['date']}, {agg['trucks']} trucks, "
+        f"{meta['runs']} runs, {agg['log_s'] / 3600:.2f} h of log, {meta['wall_s']:.0f} s wall "
+        f"with {meta['jobs']} worker(s).",
+        "",
+        "The plant is `airbrake_diag/sim/truck.py`, not the thesis kernel: the treadle valve "
+        "delivers into a hose volume (0.5x-3x the bench's 99 cm^3 share of V_o1) with its own "
+        "orifice to the chamber, through a delay line of 0-30 ms; return-spring preload and "
+        "rate +-30 %; valve lift and flow area +-30 %; push-rod Coulomb friction with a "
+        "breakaway force drawn per application (0 to 13-26 N: the push-out plateau moves by up "
+        "to 1-2 kPa). Per truck: 8 healthy inspection sequences (five snap applications held "
+        "2 s, 70-100 psig, reservoir supply, compressor off), 3 push rods out of adjustment and "
+        "1 leak. *Uncommissioned*: `Diagnostics` on Table I, as above. *Commissioned*: on a "
+        "baseline from `commission_frames` over a separate healthy log of the same truck (five "
+        "snap applications at 100 psig, the truck's stroke stated).",
+        "",
+    ]
+    if agg["refused"]:
+        lines += [f"Commissioning refused on {len(agg['refused'])} truck(s): "
+                  + "; ".join(f"truck {s}: {why}" for s, why in agg["refused"][:5]), ""]
+    lines += ["| target | uncommissioned | commissioned | met (commissioned) |",
+              "|---|---|---|---|"]
+    t_un = _targets_trucks(un)
+    t_co = _targets_trucks(co) if co else [(n, "-", False) for n, _, _ in t_un]
+    red = sum(un["red_alarms"].values())
+    lines.append(f"| uncommissioned: zero red false alarms | {red} red in {un['hours']:.2f} h"
+                 + (f": {un['red_alarms']}" if red else "") + " | - | "
+                 + ("yes" if red == 0 else "NO") + " (uncommissioned) |")
+    for (name, m_un, _), (_, m_co, ok) in zip(t_un, t_co, strict=True):
+        lines.append(f"| {name} | {m_un} | {m_co} | {'yes' if ok else 'NO'} |")
+    lines += ["", "| stroke at contact [mm] | runs | flagged (unc. / comm.) | max applications | "
+              "RMS error [mm] (unc. / comm.) | max error [mm] | other faults (comm.) |",
+              "|---|---|---|---|---|---|---|"]
+    co_rows = {r["stroke_mm"]: r for r in (co["stroke_rows"] if co else [])}
+    for r in un["stroke_rows"]:
+        c = co_rows.get(r["stroke_mm"], {})
+        lines.append(f"| {r['stroke_mm']:.1f} | {r['runs']} | {r['flagged']} / "
+                     f"{c.get('flagged', '-')} | {_fmt(r['max_apps'], 'd')} / "
+                     f"{_fmt(c.get('max_apps'), 'd')} | {r['rms_err_mm']:.2f} / "
+                     f"{_fmt(c.get('rms_err_mm'), '.2f')} | {r['max_abs_err_mm']:.2f} / "
+                     f"{_fmt(c.get('max_abs_err_mm'), '.2f')} | {c.get('other') or '-'} |")
+    lines += ["", "| leak [psi/min at 90 psig] | runs | LEAK flagged (unc. / comm.) | "
+              "max applications | mean estimate | other faults (comm.) |",
+              "|---|---|---|---|---|---|"]
+    co_rows = {r["leak_psi_min"]: r for r in (co["leak_rows"] if co else [])}
+    for r in un["leak_rows"]:
+        c = co_rows.get(r["leak_psi_min"], {})
+        lines.append(f"| {r['leak_psi_min']:.1f} | {r['runs']} | {r['flagged']} / "
+                     f"{c.get('flagged', '-')} | {_fmt(r['max_apps'], 'd')} / "
+                     f"{_fmt(c.get('max_apps'), 'd')} | {r['mean_est']:.2f} / "
+                     f"{_fmt(c.get('mean_est'), '.2f')} | {c.get('other') or '-'} |")
+    lines += ["", f"Uncommissioned false alarms on healthy trucks (amber and red): "
+              f"{un['alarms'] or 'none'}.", "", meta.get("truck_notes", TRUCK_NOTES).rstrip(),
+              "", TRUCKS_END]
+    return "\n".join(lines)
+
+
+TRUCK_NOTES = """\
+What these trucks show that the perturbed-Table I runs cannot: the dead volume (hose + chamber)
+and the valve's flow set the whole apply transient, and Table I's V_o1 is wrong for most of
+them, so without a baseline the stroke estimate absorbs the volume difference (a longer hose
+reads as a longer push rod or as a restriction). The commissioned column judges each truck
+against what it was when known good; what it still cannot tell apart is a change of dead
+volume after commissioning (a replaced, longer hose) from a change of stroke.
+"""
+
+
+def _run_trucks(quick: bool, jobs: int, t0: float) -> tuple[list[dict], int]:
+    tasks = build_truck_tasks(quick)
+    results: list[dict] = []
+    pool = ProcessPoolExecutor(jobs) if jobs > 1 else None
+    try:
+        runs = (pool.map(run_truck_task, tasks, chunksize=1) if pool
+                else map(run_truck_task, tasks))
+        for k, rs in enumerate(runs, 1):
+            results += rs
+            print(f"  trucks {k}/{len(tasks)}, {time.monotonic() - t0:.0f} s", file=sys.stderr,
+                  flush=True)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return results, len(tasks)
+
+
+def _replace_trucks_section(text: str, section: str) -> str:
+    """``text`` with its trucks section replaced by ``section`` (appended if absent)."""
+    if TRUCKS_BEGIN in text and TRUCKS_END in text:
+        head, rest = text.split(TRUCKS_BEGIN, 1)
+        tail = rest.split(TRUCKS_END, 1)[1]
+        return head + section + tail
+    return text.rstrip("\n") + "\n\n" + section + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a small matrix (smoke test)")
+    ap.add_argument("--trucks", action="store_true",
+                    help="only the structurally different trucks; rewrites only their section "
+                         "of the markdown file")
     ap.add_argument("--jobs", type=int, default=max(1, min(2, os.cpu_count() or 1)))
     ap.add_argument("--out", default=str(ROOT / "docs" / "detection.md"),
                     help="markdown table to write (default docs/detection.md; with --quick "
@@ -504,42 +878,66 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--from-json", metavar="FILE",
                     help="re-render the table from a --json file of an earlier run (no runs)")
     args = ap.parse_args(argv)
+    meta_common = {"date": time.strftime("%Y-%m-%d"), "version": __version__,
+                   "machine": f"{platform.machine()} {os.cpu_count()} cores, Python "
+                              f"{platform.python_version()}", "jobs": args.jobs}
     if args.from_json:
         saved = json.loads(Path(args.from_json).read_text())
-        text = render(aggregate(saved["results"]), saved["meta"] | {"notes": NOTES})
-        Path(args.out).write_text(text + "\n")
+        parts = []
+        if saved.get("results"):
+            parts.append(render(aggregate(saved["results"]), saved["meta"] | {"notes": NOTES}))
+        if saved.get("truck_results"):
+            parts.append(render_trucks(aggregate_trucks(saved["truck_results"]),
+                                       saved["truck_meta"]))
+        text = "\n\n".join(parts)
+        if saved.get("results"):
+            Path(args.out).write_text(text + "\n")
+        else:
+            old = Path(args.out).read_text() if Path(args.out).exists() else ""
+            Path(args.out).write_text(_replace_trucks_section(old, text))
         print(text)
         return 0
-    cases = build_cases(args.quick)
     t0 = time.monotonic()
     results = []
-    pool = ProcessPoolExecutor(args.jobs) if args.jobs > 1 else None
-    try:
-        runs = pool.map(run_case, cases, chunksize=1) if pool else map(run_case, cases)
-        for k, r in enumerate(runs, 1):
-            results.append(r)
-            if k % 10 == 0 or k == len(cases):
-                print(f"  {k}/{len(cases)} runs, {time.monotonic() - t0:.0f} s", file=sys.stderr,
-                      flush=True)
-    finally:
-        if pool is not None:
-            pool.shutdown()
-    wall = time.monotonic() - t0
-    agg = aggregate(results)
-    meta = {"date": time.strftime("%Y-%m-%d"), "version": __version__,
-            "machine": f"{platform.machine()} {os.cpu_count()} cores, Python "
-                       f"{platform.python_version()}",
-            "runs": len(results), "log_h": sum(r["duration_s"] for r in results) / 3600,
-            "wall_s": wall, "jobs": args.jobs, "notes": NOTES}
-    text = render(agg, meta)
+    text = ""
+    if not args.trucks:
+        cases = build_cases(args.quick)
+        pool = ProcessPoolExecutor(args.jobs) if args.jobs > 1 else None
+        try:
+            runs = pool.map(run_case, cases, chunksize=1) if pool else map(run_case, cases)
+            for k, r in enumerate(runs, 1):
+                results.append(r)
+                if k % 10 == 0 or k == len(cases):
+                    print(f"  {k}/{len(cases)} runs, {time.monotonic() - t0:.0f} s",
+                          file=sys.stderr, flush=True)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+        wall = time.monotonic() - t0
+        meta = meta_common | {"runs": len(results),
+                              "log_h": sum(r["duration_s"] for r in results) / 3600,
+                              "wall_s": wall, "notes": NOTES}
+        text = render(aggregate(results), meta)
+    t1 = time.monotonic()
+    truck_results, n_trucks = _run_trucks(args.quick, args.jobs, t1)
+    truck_meta = meta_common | {"runs": len(truck_results), "wall_s": time.monotonic() - t1,
+                                "truck_notes": TRUCK_NOTES}
+    section = render_trucks(aggregate_trucks(truck_results), truck_meta)
+    text = text + "\n\n" + section if text else section
     print(text)
     out_given = "--out" in (argv if argv is not None else sys.argv[1:])
     if not args.quick or out_given:
-        Path(args.out).write_text(text + "\n")
+        if args.trucks:
+            old = Path(args.out).read_text() if Path(args.out).exists() else ""
+            Path(args.out).write_text(_replace_trucks_section(old, section))
+        else:
+            Path(args.out).write_text(text + "\n")
         print(f"\nwrote {args.out}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"aggregate": agg, "results": results,
-                                               "meta": meta}, indent=1, default=str))
+        Path(args.json).write_text(json.dumps(
+            {"aggregate": aggregate(results) if results else None, "results": results,
+             "meta": meta if results else None, "truck_results": truck_results,
+             "truck_meta": truck_meta}, indent=1, default=str))
     return 0
 
 

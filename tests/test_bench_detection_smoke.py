@@ -24,7 +24,7 @@ def test_quick_matrix_writes_the_table(tmp_path):
     out = tmp_path / "detection.md"
     assert bench.main(["--quick", "--jobs", "1", "--out", str(out),
                        "--json", str(tmp_path / "d.json")]) == 0
-    text = out.read_text()
+    text, trucks = out.read_text().split(bench.TRUCKS_BEGIN)
     assert text.startswith("# Detection benchmark")
     targets = [ln for ln in text.splitlines() if ln.startswith("| ") and ln.endswith(" |")
                and ("yes" in ln.split("|")[-2] or "NO" in ln.split("|")[-2])]
@@ -33,3 +33,6 @@ def test_quick_matrix_writes_the_table(tmp_path):
     assert "| 50.8 | 1 | 1 |" in text
     assert "| reservoir | 6.0 | 1 | 1 |" in text
     assert "| 0.50 | 1 | 1 |" in text
+    # the structurally different trucks: both columns, the leak flagged in each
+    assert "## Trucks that are not our model" in trucks and bench.TRUCKS_END in trucks
+    assert "| 6.0 | 1 | 1 / 1 |" in trucks
