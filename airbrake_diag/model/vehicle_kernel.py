@@ -40,9 +40,13 @@ volume's own line factor: inlet f(P_o, A_in,v s_o) from the valve's supply, exha
 f(P_o, A_ex,v s_o) to atmosphere, leak f(P_o, A_leak,o) to atmosphere, with
 s_o = line factor of the valve x the volume's restriction. Each output has its own line (the
 bench calibration shows the line, not the seat, limits the flow: the line factor is 0.065),
-so a restricted hose slows its own chamber only. The delivery pressure P_d in a valve's
-balance is the mean pressure of its outputs (for the bench's single chamber, the chamber
-pressure itself: the bench model is the one-output case and gives the same numbers).
+so a restricted hose slows its own chamber only. Outputs of one valve share its delivery
+port, so they also exchange air with each other through their two lines in series (area
+a_i a_j / sqrt(a_i^2 + a_j^2), each line's area at full valve lift): without it two lines of
+different volumes left at hold would stay at different pressures. The delivery pressure P_d
+in a valve's balance is the mean pressure of its outputs. For the bench's single chamber
+that is the chamber pressure and there is no exchange: the bench model is the one-output
+case and gives the same numbers.
 
 Numerics (as in the bench kernel, see its docstring): (4.65) in conservative mass form with
 the chamber air mass as the RK4 variable, the isentropic temperature reference of each volume
@@ -92,8 +96,9 @@ VALVE_TREADLE, VALVE_FOLLOWER, VALVE_RELAY = 0, 1, 2
 #: Discrete state ``disc``: x_pe reference of (4.17) [m], history head, then one phase per valve.
 D_XPE, D_HEAD, D_PHASE0 = 0, 1, 2
 
-#: Rows of the per-volume flow diagnostics ``vflow`` [kg/s], RK4-weighted step means.
-F_IN, F_EX, F_LEAK = 0, 1, 2
+#: Rows of the per-volume flow diagnostics ``vflow`` [kg/s], RK4-weighted step means: inlet,
+#: exhaust, leak, and the equalising flow from the other outputs of the same valve.
+F_IN, F_EX, F_LEAK, F_EQ = 0, 1, 2, 3
 
 _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 
@@ -240,7 +245,7 @@ def stage_flows(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, vp, kp, out_ptr,
                 wk, kv, kr, vflow, kflow):
     """Net mass flows [kg/s] into every volume (``kv``) and reservoir (``kr``) at one stage.
 
-    ``vflow[F_IN/F_EX/F_LEAK, o]`` receive the port flows of each volume (positive into it),
+    ``vflow[F_IN/F_EX/F_LEAK/F_EQ, o]`` receive the port flows of each volume (positive into it),
     ``kflow[0, v]`` a valve's charge flow into its reservoir, ``kflow[1, v]`` its bounded inlet
     lift and ``kflow[2, v]`` its bounded exhaust lift. ``wk`` is a work array (5, n_valve).
     """
@@ -281,13 +286,34 @@ def stage_flows(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, vp, kp, out_ptr,
         vflow[F_IN, o] = m_in
         vflow[F_EX, o] = m_ex
         vflow[F_LEAK, o] = m_leak
+        vflow[F_EQ, o] = 0.0
         kv[o] = m_in + m_ex + m_leak
         if kp[v, K_VRES] > 0.0:
             kr[v] -= m_in
+    # outputs of one valve share its delivery port: they equalise through their own lines in
+    # series (the line capacity: its area at full valve lift), also while the valve holds
+    for v in range(kp.shape[0]):
+        a = out_ptr[v]
+        b = out_ptr[v + 1]
+        if b - a < 2:
+            continue
+        full = 2.0 * math.pi * kp[v, K_AFAC] * kp[v, K_RIN] * kp[v, K_LIN]
+        for i in range(a, b):
+            oi = out_idx[i]
+            ai = full * vp[oi, V_SCALE]
+            for j in range(i + 1, b):
+                oj = out_idx[j]
+                aj = full * vp[oj, V_SCALE]
+                a_eff = ai * aj / math.sqrt(ai * ai + aj * aj)
+                m_eq = _nozzle(p[oi], p[oj], t_o, a_eff, c_d, gamma, r_gas, crit, choked)
+                vflow[F_EQ, oi] += m_eq
+                vflow[F_EQ, oj] -= m_eq
+                kv[oi] += m_eq
+                kv[oj] -= m_eq
 
 
 #: Row count of the per-volume work array of :func:`rk4_step`.
-N_WORK_V = 11
+N_WORK_V = 12
 #: Row count of the per-valve work array of :func:`rk4_step`.
 N_WORK_K = 13
 
@@ -298,7 +324,7 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
     """Advance the vehicle in place by one classical RK4 step of ``dt`` [s], inputs held.
 
     ``p`` volume pressures, ``p_res`` valve reservoir pressures [Pa abs], ``disc`` discrete
-    state (``D_*``), ``hist`` control-line history (n_valve, L). ``vflow`` (3, n_vol) and
+    state (``D_*``), ``hist`` control-line history (n_valve, L). ``vflow`` (4, n_vol) and
     ``kflow`` (3, n_valve) end holding the RK4-weighted (1, 2, 2, 1)/6 means of the stage
     flows, so that a flow times ``dt`` is the mass that crossed the port in the step.
     ``wv`` (N_WORK_V, n_vol) and ``wk`` (N_WORK_K, n_valve) are work arrays.
@@ -320,6 +346,7 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
     f_ex_acc = wv[8]
     f_lk_acc = wv[9]
     p_stage = wv[10]
+    f_eq_acc = wv[11]
     pr0 = wk[5]
     kr = wk[6]
     accr = wk[7]
@@ -356,6 +383,7 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
         f_in_acc[o] = 0.0
         f_ex_acc[o] = 0.0
         f_lk_acc[o] = 0.0
+        f_eq_acc[o] = 0.0
     for v in range(n_k):
         pr0[v] = p_res[v]
         accr[v] = 0.0
@@ -392,6 +420,7 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
             f_in_acc[o] += w * vflow[F_IN, o]
             f_ex_acc[o] += w * vflow[F_EX, o]
             f_lk_acc[o] += w * vflow[F_LEAK, o]
+            f_eq_acc[o] += w * vflow[F_EQ, o]
         for v in range(n_k):
             accr[v] += w * kr[v]
             krk[v] += w * kflow[0, v]
@@ -401,6 +430,7 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
         vflow[F_IN, o] = f_in_acc[o] / 6.0
         vflow[F_EX, o] = f_ex_acc[o] / 6.0
         vflow[F_LEAK, o] = f_lk_acc[o] / 6.0
+        vflow[F_EQ, o] = f_eq_acc[o] / 6.0
         p[o] = _clamp(pressure_from_scaled_mass(mu0[o] + dt / 6.0 * sc[o] * acc[o], vp, o,
                                                 gamma), lo[o], hi[o])
     for v in range(n_k):
@@ -452,6 +482,7 @@ def advance(p, p_res, disc, hist, f_p, x_p, p_sup, t_span, dt, prm, vp, kp, out_
             mass[0, o] += vflow[F_IN, o] * h
             mass[1, o] += vflow[F_EX, o] * h
             mass[2, o] += vflow[F_LEAK, o] * h
+            mass[4, o] += vflow[F_EQ, o] * h
         for v in range(n_k):
             mass[3, v] += kflow[0, v] * h
         steps += 1

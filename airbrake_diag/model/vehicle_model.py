@@ -15,10 +15,10 @@ per ``[[chambers]]`` ``id``, ``type`` (9, 12, 16, 20, 24, 30, 36), ``long_stroke
 treadle: "primary" or "secondary"), ``hose_volume_m3`` (0). Only what the model needs is read
 here; unknown keys are left to the config loader.
 
-Chamber types (ASSUMPTIONS, docs/model.md "The whole vehicle"): a Type-N chamber is Table I's
-Type-20 chamber scaled by N/20 in diaphragm area A_b, return-spring preload F_kbi and rate K_b
-(the same push-out pressure, 4.0 psi: no public source gives another) and dead volume V_o1,
-plus the chamber's ``hose_volume_m3``. The healthy stroke at shoe contact x_bmax is Table I's
+Chamber types (ASSUMPTIONS, docs/model.md "The whole vehicle"): a Type-N chamber has N in^2 of
+diaphragm area A_b (FMVSS 121 Table V) and Table I's Type-20 return-spring preload F_kbi, rate
+K_b (so the same push-out pressure, 4.0 psi: no public source gives another) and dead volume
+V_o1 scaled by N/20, plus the chamber's ``hose_volume_m3``. The healthy stroke at shoe contact x_bmax is Table I's
 25.4 mm up to Type 24 and 38.1 mm (1 1/2 in, the low end of the healthy automatic-adjuster
 stroke of a Type 30 in the Peterbilt manual, vehicle-facts.md section 2) for Types 30 and 36.
 The model sees the service side of a spring-brake chamber; the parking side is held released
@@ -48,6 +48,8 @@ LARGE_TYPE_CONTACT_STROKE_M = 0.0381
 LARGE_TYPES = (30, 36)
 #: Table I's chamber is a Type-20.
 TABLE_I_TYPE = 20
+#: One square inch [m^2]: a Type-N chamber has N in^2 of effective area.
+SQUARE_INCH_M2 = 0.00064516
 PILOTS = ("primary", "secondary", "trailer_control")
 SIDES = ("left", "right")
 UNITS = ("tractor", "trailer")
@@ -146,13 +148,20 @@ class VehicleTopology:
 
 
 def chamber_model_params(model: ModelParams, c: ChamberSpec) -> ModelParams:
-    """``model`` with the chamber section of a Type ``c.type`` chamber (module docstring)."""
+    """``model`` with the chamber section of a Type ``c.type`` chamber (module docstring).
+
+    A_b is N in^2 exactly (FMVSS 121 Table V, as ``configs/chamber_types.toml``), so a Type-20
+    chamber without extra hose is what the bench pipeline uses (``VehicleConfig.model_for``);
+    F_kbi, K_b and V_o1 are Table I's times N/20.
+    """
     ch = model.chamber
     s = c.type / TABLE_I_TYPE
     x_bmax = LARGE_TYPE_CONTACT_STROKE_M if c.type in LARGE_TYPES else ch.x_bmax_m
-    if c.type == TABLE_I_TYPE and c.hose_volume_m3 == 0.0:
-        return model
-    return model.replace_section("chamber", a_b_m2=ch.a_b_m2 * s, f_kbi_n=ch.f_kbi_n * s,
+    area = c.type * SQUARE_INCH_M2
+    if c.type == TABLE_I_TYPE:
+        return model.replace_section("chamber", a_b_m2=area,
+                                     v_o1_m3=ch.v_o1_m3 + c.hose_volume_m3)
+    return model.replace_section("chamber", a_b_m2=area, f_kbi_n=ch.f_kbi_n * s,
                                  k_b_n_per_m=ch.k_b_n_per_m * s,
                                  v_o1_m3=ch.v_o1_m3 * s + c.hose_volume_m3, x_bmax_m=x_bmax)
 
@@ -512,11 +521,12 @@ class VehicleModel:
         self._p_res = np.full(n_v, sup)
         self._disc = np.zeros(vk.D_PHASE0 + n_v)
         self._hist = np.full((n_v, max_delay + 1), p0)
-        self._vflow = np.zeros((3, n_vol))
+        self._vflow = np.zeros((4, n_vol))
         self._kflow = np.zeros((3, n_v))
         #: accumulated port masses [kg]: rows inlet, exhaust, leak per volume (chambers, then
-        #: control lines), row 3 the reservoir charge per valve (positive into the volume)
-        self.port_mass_kg = np.zeros((4, max(n_vol, n_v)))
+        #: control lines), row 3 the reservoir charge per valve, row 4 the air from the other
+        #: outputs of the same valve (positive into the volume)
+        self.port_mass_kg = np.zeros((5, max(n_vol, n_v)))
         self._inputs = (0.0, 0.0, sup)
 
     # ------------------------------------------------------------------ inputs

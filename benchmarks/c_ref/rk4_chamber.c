@@ -5,7 +5,7 @@
  * The same computation as airbrake_diag/model/vehicle_kernel.py for the topology "one treadle
  * valve, n chambers on its primary delivery": per RK4 stage the treadle valve's force balances
  * (4.15)/(4.17) at the mean delivery pressure, the lift bound, the isentropic nozzle flow (4.66)
- * into and out of each chamber plus its leak, the conservative (mass) form of (4.65) with the
+ * into and out of each chamber plus its leak and between the chambers (their lines in series), the conservative (mass) form of (4.65) with the
  * pressure recovered from the scaled mass by (4.52)/(4.55)/(4.58) (closed form or safeguarded
  * Newton), stage clamps, thermal references fixed over a step, and the x_pe update of (4.17)
  * after the step. Plain loops, no SIMD intrinsics: what a C programmer would write first.
@@ -110,6 +110,17 @@ static void flows(int n, const double *p, const double *tab, double p_s, double 
         k[o] = nozzle(p[o], p_s, q->v[IX_TO], a * q->v[IX_RPV] * lift_in, q)
              + nozzle(p[o], q->v[IX_PATM], q->v[IX_TATM], a * q->v[IX_RPP] * lift_ex, q)
              + nozzle(p[o], q->v[IX_PATM], q->v[IX_TATM], c[VC_LEAK], q);
+    }
+    /* the outputs equalise through their lines in series */
+    double full = 2.0 * M_PI * q->v[IX_LINE] * q->v[IX_RPV] * q->v[IX_LIN];
+    for (int i = 0; i < n; i++) {
+        double ai = full * tab[(size_t)i * N_VC + VC_SCALE];
+        for (int j = i + 1; j < n; j++) {
+            double aj = full * tab[(size_t)j * N_VC + VC_SCALE];
+            double m = nozzle(p[i], p[j], q->v[IX_TO], ai * aj / sqrt(ai * ai + aj * aj), q);
+            k[i] += m;
+            k[j] -= m;
+        }
     }
 }
 
