@@ -73,8 +73,10 @@ from airbrake_diag.records import ChamberEstimate, HealthEvent, RawFrame
 from airbrake_diag.sdnotify import SystemdNotifier, watchdog_period_s
 from airbrake_diag.vehicle import BusConfig, VehicleConfig
 
-#: Interfaces the daemon opens: SocketCAN in production, python-can's in-process ``virtual``
-#: bus in tests. Never ``udp_multicast``: it sends to the LAN.
+#: Interfaces the daemon opens with settings of its own: SocketCAN (error frames on, a larger
+#: receive buffer, link checks) and python-can's in-process ``virtual`` bus (tests). Any other
+#: python-can interface (``can.VALID_INTERFACES``) is opened with the config's bitrate and
+#: the caller's options. ``udp_multicast`` sends to the LAN: only in a private namespace.
 SUPPORTED_INTERFACES = ("socketcan", "virtual")
 #: Longest a ``recv`` blocks [s]: how soon the receive thread sees a stop request.
 RECV_TIMEOUT_S = 0.1
@@ -168,26 +170,63 @@ class BusDown(Exception):
 
 
 # ------------------------------------------------------------------ the bus
-def open_bus(bus: BusConfig) -> Any:
-    """A python-can bus for ``bus``, with every argument explicit.
+def open_bus(bus: BusConfig, options: dict[str, Any] | None = None) -> Any:
+    """A python-can bus for ``bus``: any python-can interface, ``options`` passed to
+    ``can.Bus`` as keyword arguments (they win over the defaults here).
 
     SocketCAN takes its bitrate from ``ip link`` (not from here); error frames are enabled
-    so that bus-off reaches the pipeline. Raises ``OSError`` (missing interface: Errno 19,
-    no CAN in the kernel: Errno 97) or ``can.CanError``; :class:`ConfigError` for an
-    interface the daemon does not open.
+    so that bus-off reaches the pipeline. Other interfaces get ``bitrate`` from the config.
+    Raises ``OSError`` (missing interface: Errno 19, no CAN in the kernel: Errno 97) or
+    ``can.CanError`` (:func:`explain_open_error` says what to do); :class:`ConfigError` for a
+    name python-can does not know.
     """
     import can  # python-can is imported only where a bus is opened
 
+    options = dict(options or {})
     if bus.interface == "socketcan":
-        sock_bus = can.Bus(interface="socketcan", channel=bus.channel,
-                           receive_own_messages=False, local_loopback=True, fd=False,
-                           ignore_rx_error_frames=False)
+        kwargs = {"receive_own_messages": False, "local_loopback": True, "fd": False,
+                  "ignore_rx_error_frames": False, **options}
+        sock_bus = can.Bus(interface="socketcan", channel=bus.channel, **kwargs)
         _enlarge_receive_buffer(sock_bus)
         return sock_bus
     if bus.interface == "virtual":
-        return can.Bus(interface="virtual", channel=bus.channel, receive_own_messages=False)
-    raise ConfigError(f"interface {bus.interface!r} is not supported by the daemon; "
-                      f"use one of {', '.join(SUPPORTED_INTERFACES)}")
+        return can.Bus(interface="virtual", channel=bus.channel,
+                       **{"receive_own_messages": False, **options})
+    if bus.interface not in can.VALID_INTERFACES:
+        raise ConfigError(f"interface {bus.interface!r} is not a python-can interface; use "
+                          f"one of {', '.join(sorted(can.VALID_INTERFACES))}")
+    return can.Bus(interface=bus.interface, channel=bus.channel,
+                   **{"bitrate": bus.bitrate, **options})
+
+
+def explain_open_error(bus: BusConfig, exc: BaseException) -> str:
+    """One line saying why ``bus`` did not open and the commands that fix it."""
+    import errno
+
+    ch = bus.channel
+    where = f"{bus.interface}:{ch}"
+    code = getattr(exc, "errno", None)
+    if code is None and isinstance(exc.__cause__, OSError):
+        code = exc.__cause__.errno
+    if bus.interface == "socketcan":
+        if code in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            return (f"cannot open {where}: this kernel has no SocketCAN (errno {code}); load "
+                    f"it with `sudo modprobe can-raw` (and `sudo modprobe vcan` for a virtual "
+                    f"bus), or use --interface virtual for an in-process test bus")
+        if code == errno.ENODEV or not (Path("/sys/class/net") / ch).exists():
+            return (f"cannot open {where}: there is no network interface {ch}; create a "
+                    f"virtual one with `sudo modprobe vcan`, `sudo ip link add dev {ch} type "
+                    f"vcan`, `sudo ip link set up {ch}` (an adapter: `sudo ip link set {ch} "
+                    f"up type can bitrate {bus.bitrate}`)")
+        if isinstance(exc, BusDown) or code == errno.ENETDOWN or socketcan_link_up(ch) is False:
+            return (f"cannot open {where}: {ch} is down; bring it up with `sudo ip link set "
+                    f"up {ch}` (an adapter: `sudo ip link set {ch} up type can bitrate "
+                    f"{bus.bitrate}`)")
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    hint = ""
+    if type(exc).__name__ == "CanInterfaceNotImplementedError":
+        hint = "; its driver or Python package is missing (see python-can's interface docs)"
+    return f"cannot open {where}: {text}{hint}"
 
 
 def _enlarge_receive_buffer(bus: Any) -> None:
@@ -442,8 +481,12 @@ class Daemon:
         self.vehicle = vehicle
         self.bus_config = vehicle.bus
         if bus_factory is None and self.bus_config.interface not in SUPPORTED_INTERFACES:
-            raise ConfigError(f"interface {self.bus_config.interface!r} is not supported by "
-                              f"the daemon; use one of {', '.join(SUPPORTED_INTERFACES)}")
+            import can
+
+            if self.bus_config.interface not in can.VALID_INTERFACES:
+                raise ConfigError(f"interface {self.bus_config.interface!r} is not a python-can "
+                                  f"interface; use one of "
+                                  f"{', '.join(sorted(can.VALID_INTERFACES))}")
         self.pipeline = Pipeline(vehicle)
         self.diagnostics = (Diagnostics(vehicle) if diagnostics is True
                             else diagnostics or None)
@@ -1157,5 +1200,6 @@ def _describe(exc: BaseException) -> str:
 __all__ = [
     "DAEMON_EVENT_KINDS", "Daemon", "DaemonStats", "EventPrinter", "FrameLog", "LatencyWindow",
     "NOTEWORTHY", "SUPPORTED_INTERFACES", "backoff_delay_s", "default_link_check",
+    "explain_open_error",
     "message_to_frame", "open_bus", "socketcan_link_up", "warm_up",
 ]

@@ -21,6 +21,7 @@ import tomllib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+from typing import Any
 
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.errors import ConfigError, LogFormatError
@@ -234,6 +235,46 @@ def play_to_bus(frames: Iterable[RawFrame], bus, realtime: bool = True, *,
     return n
 
 
+class ChannelRouter:
+    """Send frames to buses by the channel they were logged on, as ``canplayer`` maps
+    interfaces (``vcan0=can0``): with a ``mapping`` (logged channel -> bus channel) a frame
+    of an unmapped channel is not sent (counted in :attr:`skipped`); without one every frame
+    goes to the only bus. Has the ``send`` of a python-can bus, for :func:`replay_frames` and
+    :func:`play_to_bus`.
+    """
+
+    def __init__(self, buses: dict[str, Any], mapping: dict[str, str] | None = None) -> None:
+        if not buses:
+            raise ValueError("no bus to send to")
+        if mapping is None and len(buses) != 1:
+            raise ValueError("several buses need a channel mapping")
+        missing = set((mapping or {}).values()) - set(buses)
+        if missing:
+            raise ValueError(f"no bus for mapped channel(s) {sorted(missing)}")
+        self.buses = buses
+        self.mapping = mapping
+        self._only = next(iter(buses.values())) if mapping is None else None
+        self.sent = 0
+        self.skipped = 0
+        self.channel_info = ", ".join(str(getattr(b, "channel_info", name))
+                                      for name, b in buses.items())
+
+    def send(self, msg, timeout: float | None = None) -> None:
+        bus = self._only
+        if bus is None:
+            target = self.mapping.get(msg.channel or "")
+            if target is None:
+                self.skipped += 1
+                return
+            bus = self.buses[target]
+        bus.send(msg, timeout)
+        self.sent += 1
+
+    def shutdown(self) -> None:
+        for bus in self.buses.values():
+            bus.shutdown()
+
+
 # ------------------------------------------------------------------ the shell
 @dataclass
 class FrameSource:
@@ -370,6 +411,19 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
 
     if out_path is None:
         return run(None), source, vehicle
+    from airbrake_diag.io.logformats import FrameFileWriter, is_raw_output
+
+    if is_raw_output(out_path):
+        # raw frames (ASC, BLF, CSV, TRC, candump .log) as python-can's tools write them; the
+        # pipeline and diagnostics still run (summary, fault edges), nothing else is written
+        with atomic_output(out_path, inputs=(in_path,)) as tmp:
+            writer = FrameFileWriter(tmp, Path(out_path).suffix)
+            source.frames = _written(source.frames, writer.write_frame)
+            try:
+                summary = run(None)
+            finally:
+                writer.close()
+        return summary, source, vehicle
     # written to a temporary file and renamed when complete: a failure (a bad input found
     # half-way, a full disk, Ctrl-C) leaves no partial output and an existing file as it was
     with atomic_output(out_path, inputs=(in_path,)) as tmp:
@@ -385,6 +439,13 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
             raise
         log.close()
     return summary, source, vehicle
+
+
+def _written(frames: Iterable[RawFrame], write: Callable[[RawFrame], None]
+             ) -> Iterator[RawFrame]:
+    for frame in frames:
+        write(frame)
+        yield frame
 
 
 def _no_frames_message(path: str | Path, source: FrameSource) -> str:
@@ -413,6 +474,6 @@ def derived_messages(path: str | Path, exclude: Iterable[str] = (mcap_log.TOPIC_
 
 
 __all__ = [
-    "FrameSource", "ReplaySummary", "derived_messages", "open_frames", "play_to_bus",
-    "replay_file", "replay_frames", "to_can_message", "vehicle_from_metadata",
+    "ChannelRouter", "FrameSource", "ReplaySummary", "derived_messages", "open_frames",
+    "play_to_bus", "replay_file", "replay_frames", "to_can_message", "vehicle_from_metadata",
 ]

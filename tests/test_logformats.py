@@ -163,3 +163,14 @@ def test_a_corrupt_blf_is_a_clear_error(tmp_path):
     path.write_bytes(data[:200] + bytes(5000))
     with pytest.raises(LogFormatError, match="cut.blf"):
         list(open_frames(path).frames)
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc", ".log"])
+def test_replay_out_by_suffix_writes_the_raw_frames(utc, tmp_path, capsys, candump_frames,
+                                                    suffix):
+    out = tmp_path / f"copy{suffix}"
+    assert main(["replay", str(CANDUMP), "--out", str(out), "--no-progress"]) == 0
+    stdout = capsys.readouterr().out
+    assert f"wrote {out} (9003 frames)" in stdout and "faults: none" in stdout
+    assert _content(list(open_frames(out).frames)) == _content(candump_frames)
+    assert not list(tmp_path.glob("*.part"))

@@ -8,10 +8,12 @@ log's duration, the real-time factor and the residual RMS of each chamber.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
 from airbrake_diag.cli import add_serve_arguments, start_sinks
+from airbrake_diag.cli._bus_args import add_bus_arguments
 from airbrake_diag.errors import AirbrakeDiagError
 
 #: The progress bar is redrawn at most this often [s].
@@ -28,9 +30,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                     "possible unless --realtime. Without --config, an MCAP log is replayed "
                     "with the vehicle config stored in it, a candump log with the bench "
                     "default.")
-    parser.add_argument("input", metavar="IN.mcap|IN.log", help="recorded log")
+    parser.add_argument("input", metavar="IN.mcap|IN.log|IN.asc|IN.blf|...",
+                        help="recorded log: MCAP, candump (-L or -ta), or any log python-can "
+                             "reads (Vector ASC/BLF, PEAK TRC, python-can CSV/SQLite, MF4 "
+                             "with asammdf), told apart by content")
     parser.add_argument("--out", metavar="OUT.mcap",
-                        help="MCAP log to write (required unless --to-bus)")
+                        help="MCAP log to write (required unless --to-bus); OUT.asc, .blf, "
+                             ".csv, .trc or .log (candump) writes the raw frames only")
     parser.add_argument("--config", metavar="VEHICLE.toml",
                         help="vehicle config (default: the one stored in an MCAP log, else "
                              "configs/vehicle_bench.toml)")
@@ -53,11 +59,17 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                           help="show a progress bar on stderr even when it is not a terminal")
     progress.add_argument("--no-progress", action="store_true", help="no progress bar")
     bus = parser.add_argument_group("bus output (as canplayer)")
-    bus.add_argument("--to-bus", action="store_true", help="also send every frame to a bus")
-    bus.add_argument("--interface", choices=("virtual", "socketcan"), default="socketcan",
-                     help="python-can interface (default socketcan)")
-    bus.add_argument("--channel", metavar="NAME", help="bus channel, e.g. vcan0 (default: the "
-                                                       "vehicle config's [bus] channel)")
+    bus.add_argument("--to-bus", action="store_true",
+                     help="also send every frame to a bus, paced by the log's timing")
+    add_bus_arguments(bus, channel_help="bus channel, e.g. vcan0 (default: python-can's "
+                                        "config, else the vehicle config's [bus] channel)")
+    bus.add_argument("--fast", action="store_true",
+                     help="with --to-bus: as fast as possible (not paced)")
+    bus.add_argument("--map", metavar="LOGGED=BUS", action="append", default=[],
+                     help="send the frames logged on LOGGED to channel BUS, e.g. can0=vcan0 "
+                          "(repeatable; frames of unmapped channels are not sent)")
+    bus.add_argument("--loop", metavar="N", type=int, default=1,
+                     help="with --to-bus: play the log N times (diagnosed once)")
     parser.set_defaults(func=run)
 
 
@@ -104,7 +116,11 @@ def summary_line(summary, out_path: str | None) -> str:
         text += "; residual RMS " + ", ".join(
             f"{cid} {rms:.3f} kPa" for cid, rms in snap.residual_rms_kpa.items())
     if out_path is not None:
-        text += f"; wrote {out_path} ({sum(summary.records.values())} messages)"
+        from airbrake_diag.io.logformats import is_raw_output
+
+        what = (f"{summary.frames} frames" if is_raw_output(out_path)
+                else f"{sum(summary.records.values())} messages")
+        text += f"; wrote {out_path} ({what})"
     if summary.sent:
         text += f"; sent {summary.sent} frames"
     return text
@@ -118,14 +134,20 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out is None and not args.to_bus:
         raise AirbrakeDiagError("--out OUT.mcap is required (or --to-bus)")
-    if not args.to_bus and args.channel is not None:
-        raise AirbrakeDiagError("--channel applies to --to-bus only")
+    bus_flags = [name for name, given in (
+        ("--channel", args.channel is not None), ("--interface", args.interface is not None),
+        ("--bus-option", bool(args.bus_options)), ("--fast", args.fast),
+        ("--map", bool(args.map)), ("--loop", args.loop != 1)) if given]
+    if not args.to_bus and bus_flags:
+        raise AirbrakeDiagError(f"{bus_flags[0]} applies to --to-bus only")
+    if args.loop < 1:
+        raise AirbrakeDiagError(f"--loop {args.loop}: must be 1 or more")
     vehicle = load_vehicle(args.config) if args.config is not None else None
     show = not args.no_progress and (args.force_progress or sys.stderr.isatty())
     bar = ProgressBar(sys.stderr, "replay") if show else None
     bus = None
     if args.to_bus:
-        bus = _open_bus(args, vehicle)
+        bus = _open_router(args, vehicle)
     if args.summary is not None and args.no_diagnostics:
         raise AirbrakeDiagError("--summary needs the diagnostics stage (drop --no-diagnostics)")
     printer = None if args.quiet_faults else EdgePrinter(sys.stdout, bar)
@@ -134,20 +156,23 @@ def run(args: argparse.Namespace) -> int:
         print(url, flush=True)
     try:
         summary, source, used = replay_file(args.input, args.out, vehicle,
-                                            realtime=args.realtime, bus=bus, progress=bar,
+                                            realtime=args.realtime or (
+                                                args.to_bus and not args.fast),
+                                            bus=bus, progress=bar,
                                             software_version=__version__,
                                             diagnostics=not args.no_diagnostics,
                                             on_diagnostics=printer,
                                             on_records=(live.sink.publish_many
                                                         if live.sink else None))
+        if bus is not None:
+            summary = dataclasses.replace(summary, sent=_play_again(args, bus))
         if live.sink is not None and args.linger > 0:
             try:
                 time.sleep(args.linger)
             except KeyboardInterrupt:
                 pass
     except _can_errors() as exc:
-        raise AirbrakeDiagError(f"sending to {args.interface}:{bus.channel_info}: "
-                                f"{exc}") from exc
+        raise AirbrakeDiagError(f"sending to {bus.channel_info}: {exc}") from exc
     finally:
         if bar is not None:
             bar.end()
@@ -161,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
         where = "stored in the log" if used.path.endswith("#vehicle_config") else "default"
         print(f"vehicle ({where}): {used.name}")
     print(summary_line(summary, args.out))
+    if bus is not None and bus.skipped:
+        print(f"not sent: {bus.skipped} frames logged on channels --map does not name")
     if summary.diagnostics is not None:
         for line in diagnostics_lines(summary.diagnostics):
             print(line)
@@ -254,15 +281,44 @@ def _can_errors() -> tuple[type[BaseException], ...]:
     return (can.CanError,)
 
 
-def _open_bus(args: argparse.Namespace, vehicle):
-    import can
+def parse_map(items: list[str]) -> dict[str, str]:
+    """``["can0=vcan0"]`` -> ``{"can0": "vcan0"}`` (logged channel -> bus channel)."""
+    out: dict[str, str] = {}
+    for item in items:
+        logged, sep, target = (s.strip() for s in item.partition("="))
+        if not sep or not logged or not target:
+            raise AirbrakeDiagError(f"--map {item!r}: expected LOGGED=BUS, e.g. can0=vcan0")
+        out[logged] = target
+    return out
 
-    channel = args.channel
-    if channel is None:
-        from airbrake_diag.vehicle import load_vehicle
 
-        channel = (vehicle or load_vehicle(None)).bus.channel
+def _open_router(args: argparse.Namespace, vehicle):
+    """The buses --to-bus sends to: one, or one per --map target (any python-can interface,
+    its --bus-option's; a missing interface says how to create it)."""
+    from airbrake_diag.cli._bus_args import choose_bus, open_chosen
+    from airbrake_diag.replay import ChannelRouter
+    from airbrake_diag.vehicle import load_vehicle
+
+    choice = choose_bus(args, (vehicle or load_vehicle(None)).bus)
+    mapping = parse_map(args.map) if args.map else None
+    targets = sorted(set(mapping.values())) if mapping else [choice.config.channel]
+    buses: dict = {}
     try:
-        return can.Bus(interface=args.interface, channel=channel)
-    except (OSError, can.CanError) as exc:
-        raise AirbrakeDiagError(f"cannot open {args.interface}:{channel}: {exc}") from exc
+        for target in targets:
+            buses[target] = open_chosen(dataclasses.replace(
+                choice, config=dataclasses.replace(choice.config, channel=target)))
+    except BaseException:
+        for b in buses.values():
+            b.shutdown()
+        raise
+    return ChannelRouter(buses, mapping)
+
+
+def _play_again(args: argparse.Namespace, router) -> int:
+    """Loops 2..N of --loop: the frames to the bus again (not diagnosed again); the frames
+    sent in all."""
+    from airbrake_diag.replay import open_frames, play_to_bus
+
+    for _ in range(args.loop - 1):
+        play_to_bus(open_frames(args.input).frames, router, realtime=not args.fast)
+    return router.sent

@@ -20,7 +20,8 @@ from pathlib import Path
 
 from airbrake_diag import __version__
 from airbrake_diag.cli import add_serve_arguments, positive_float, start_sinks
-from airbrake_diag.daemon import SUPPORTED_INTERFACES, Daemon
+from airbrake_diag.cli._bus_args import add_bus_arguments, check_bus_opens, choose_bus
+from airbrake_diag.daemon import Daemon, open_bus
 from airbrake_diag.errors import AirbrakeDiagError
 from airbrake_diag.vehicle import DEFAULT_VEHICLE, load_vehicle
 
@@ -50,11 +51,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", metavar="VEHICLE.toml",
                         help=f"vehicle configuration (default: the embedded "
                              f"configs/{DEFAULT_VEHICLE})")
-    parser.add_argument("--interface", choices=SUPPORTED_INTERFACES,
-                        help="python-can interface (default from the config's [bus]); "
-                             "'virtual' is python-can's in-process bus, for tests")
-    parser.add_argument("--channel", metavar="NAME",
-                        help="CAN channel, e.g. can0 or vcan0 (default from the config)")
+    add_bus_arguments(parser, channel_help="CAN channel, e.g. can0, vcan0, PCAN_USBBUS1 "
+                                           "(default from python-can's config or the "
+                                           "vehicle config)")
     parser.add_argument("--log", metavar="OUT.mcap", default=DEFAULT_LOG,
                         help=f"MCAP log to write; {TIME_PLACEHOLDER} becomes the start time "
                              f"(UTC) (default: {DEFAULT_LOG} in the working directory)")
@@ -80,14 +79,12 @@ def log_path(template: str, started: datetime) -> Path:
 def run(args: argparse.Namespace) -> int:
     """Run the daemon until a signal or ``--duration``; returns the exit status."""
     vehicle = load_vehicle(args.config)
-    bus = vehicle.bus
-    if args.interface is not None or args.channel is not None:
-        bus = dataclasses.replace(bus, interface=args.interface or bus.interface,
-                                  channel=args.channel or bus.channel)
-        vehicle = dataclasses.replace(vehicle, bus=bus)
-    if bus.interface not in SUPPORTED_INTERFACES:
-        raise AirbrakeDiagError(f"{vehicle.path}: [bus] interface {bus.interface!r} is not "
-                                f"supported; use one of {', '.join(SUPPORTED_INTERFACES)}")
+    choice = choose_bus(args, vehicle.bus)
+    bus = choice.config
+    vehicle = dataclasses.replace(vehicle, bus=bus)
+    # a missing interface or no CAN in the kernel: one line with the commands that fix it,
+    # exit 2 (not a retry loop that ends in "0 received")
+    check_bus_opens(choice)
     from airbrake_diag.io.mcap_log import McapLog  # the mcap package only when logging
 
     from airbrake_diag.outpath import check_output_path, output_error
@@ -117,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     events = None if args.quiet else sys.stderr
     live = start_sinks(args, vehicle)
     daemon = Daemon(vehicle, open_log, events=events, diagnostics=not args.no_diagnostics,
-                    stream=live.sink)
+                    stream=live.sink, bus_factory=lambda cfg: open_bus(cfg, choice.options))
     if not args.quiet:
         for url in live.urls:
             print(f"airbrake-diag run: {url}", file=sys.stderr, flush=True)

@@ -327,20 +327,20 @@ class FrameFileWriter:
     remote frames (it warns). The file is complete after :meth:`close`.
     """
 
-    def __init__(self, path: str | Path) -> None:
-        suffix = Path(path).suffix.lower()
+    def __init__(self, path: str | Path, suffix: str | None = None) -> None:
+        suffix = (suffix or Path(path).suffix).lower()
         if suffix not in RAW_WRITE_SUFFIXES:
             raise LogFormatError(f"{path}: raw frames are written as "
                                  f"{', '.join(RAW_WRITE_SUFFIXES)} only")
-        import can
-
         self._candump = self._writer = self._file = None
         try:
             if suffix == ".log":
                 self._file = open(path, "w", encoding="ascii", newline="\n")  # noqa: SIM115
                 self._candump = CandumpWriter(self._file, "vcan0")
-            else:
-                self._writer = can.Logger(str(path))
+            else:   # python-can's writer class for the suffix (the path may be a .part)
+                from can.io.logger import MESSAGE_WRITERS
+
+                self._writer = MESSAGE_WRITERS[suffix](str(path))
         except OSError as exc:
             raise LogFormatError(f"cannot create {path}: {exc.strerror or exc}") from exc
         self.path = str(path)
