@@ -19,14 +19,26 @@ predicted. Rules for imperfect input:
   restarted, a clock step) resets the lockstep state and resynchronises every model;
 * counter jumps count lost frames; values outside the configured plausible range are counted
   as out of range and not used; J1939 not-available values are counted and not used;
-* error frames and bus-off are counted and reported.
+* error frames and bus-off are counted and reported;
+* frames of our PGNs from a source address that is not configured (or of the contract the
+  vehicle does not use) are counted per (source address, message): an ``unknown_source``
+  event per frame, an ``unconfigured_source`` event once per source, and
+  :meth:`Pipeline.unconfigured_sources` for the summary.
+
+Both contracts (docs/can-contract.md) give the same records. A packed frame carries several
+samples (treadle and supply; up to four chamber pressures), each handled by the rules above
+for its own source, in slot order, as if it had come in its own frame at the same time; a
+not-available field is a ``not_available`` event of that source only. Under the packed
+contract every source is stale after ``timeout_periods`` periods of ``packed_rate_hz``.
 
 Speed: :meth:`Pipeline.step` takes a steady-state shortcut for the common frame (one of our
 messages from a configured, fresh source, in order, the next counter, a plausible value, no
 timeout due, the model running) with the decoding inlined (:class:`FastLayout`); every other
 frame goes through :meth:`Pipeline.step_reference`, the plain composition of the rules above.
 The two give the same records for any frames (``tests/test_pipeline_fastpath.py`` holds them
-to it on every replay log and on adversarial input).
+to it on every replay log and on adversarial input). Packed frames have no shortcut: at
+100 Hz they are a tenth of the bench contract's frames per chamber, and they go through
+:meth:`Pipeline.step_reference`.
 """
 
 from __future__ import annotations
@@ -35,7 +47,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from airbrake_diag.canbus.codec import DecodeProblem, FastLayout, FrameCodec
+from airbrake_diag.canbus.codec import DecodeProblem, FastLayout, FrameCodec, contract_of
 from airbrake_diag.model import BrakeModel
 from airbrake_diag.records import (
     ChamberEstimate,
@@ -51,6 +63,8 @@ from airbrake_diag.vehicle import VehicleConfig
 BACKWARD_JUMP_S = 1.0
 #: Health snapshots are emitted every this much frame time [ns].
 SNAPSHOT_PERIOD_NS = 1_000_000_000
+#: Default rate of the packed contract's frames [Hz] (``[timing] packed_rate_hz``).
+PACKED_RATE_HZ = 100.0
 #: CAN error class bit for bus-off in SocketCAN error frames (linux/can/error.h CAN_ERR_BUSOFF).
 CAN_ERR_BUSOFF = 0x40
 
@@ -65,6 +79,8 @@ PIPELINE_EVENT_KINDS = {
     "out_of_range": "a decoded value outside its plausible range (not used)",
     "not_available": "a J1939 not-available or error value (not used)",
     "unknown_source": "one of our PGNs from an unconfigured source address",
+    "unconfigured_source": "the first frame of one of our messages from a source address "
+                           "the vehicle config does not name (once per source and message)",
     "short_frame": "fewer data bytes than the message needs",
     "decode_error": "the DBC could not decode the frame",
     "time_jump_back": "the frame clock went back more than BACKWARD_JUMP_S",
@@ -118,7 +134,11 @@ class Pipeline:
         self.vehicle = vehicle
         self.codec = codec or FrameCodec(vehicle)
         timing = vehicle.timing
-        t_out = int(round(timing.timeout_s * 1e9))
+        if contract_of(vehicle) == "packed":
+            rate_hz = float(getattr(timing, "packed_rate_hz", PACKED_RATE_HZ))
+            t_out = int(round(timing.timeout_periods / rate_hz * 1e9))
+        else:
+            t_out = int(round(timing.timeout_s * 1e9))
         air1 = vehicle.inputs.supply == "air1"
         self._treadle = _Source("treadle", t_out)
         self._supply = _Source("supply", int(round(timing.air1_timeout_s * 1e9)) if air1
@@ -147,6 +167,8 @@ class Pipeline:
         # a time at or before which no source can time out (<= the true earliest deadline)
         self._routes: dict[int, tuple | None] = {}
         self._deadline_ns: float = -math.inf
+        # (source address, message) -> [frames, first t_ns] of our PGNs from unknown senders
+        self._unconfigured: dict[tuple[int, str], list[int]] = {}
 
     # ------------------------------------------------------------------ public
     @property
@@ -193,18 +215,21 @@ class Pipeline:
         if frame.is_error:
             self._error_frame(frame, out)
         else:
-            decoded = self.codec.decode(frame)
-            if decoded is None:
+            items = self.codec.decode_all(frame)
+            if not items:
                 self.counters["frames_other"] += 1
-            elif isinstance(decoded, DecodeProblem):
-                self.counters[decoded.kind] += 1
-                out.append(HealthEvent(t, decoded.kind, decoded.source, decoded.detail))
-            elif isinstance(decoded, TreadleSample):
-                self._on_treadle(decoded, frame, out)
-            elif decoded.kind == "chamber":
-                self._on_chamber(decoded, frame, out)
-            else:
-                self._on_supply(decoded, frame, out)
+            for decoded in items:
+                if isinstance(decoded, DecodeProblem):
+                    self.counters[decoded.kind] += 1
+                    out.append(HealthEvent(t, decoded.kind, decoded.source, decoded.detail))
+                    if decoded.kind == "unknown_source":
+                        self._note_unconfigured(decoded, out)
+                elif isinstance(decoded, TreadleSample):
+                    self._on_treadle(decoded, frame, out)
+                elif decoded.kind == "chamber":
+                    self._on_chamber(decoded, frame, out)
+                else:
+                    self._on_supply(decoded, frame, out)
         if self._t_last_ns is None or t > self._t_last_ns:
             self._t_last_ns = t
         self._maybe_snapshot(t, out)
@@ -227,6 +252,25 @@ class Pipeline:
         for f in frames:
             out.extend(self.step(f))
         return out
+
+    def unconfigured_sources(self) -> list[dict]:
+        """Our messages heard from source addresses the vehicle config does not name, in
+        order of first appearance: ``source_address``, ``message`` (DBC name), ``frames``,
+        ``first_t_ns`` and a one-line ``text`` for people."""
+        return [{"source_address": sa, "message": name, "frames": n, "first_t_ns": first,
+                 "text": _unconfigured_text(sa, name)}
+                for (sa, name), (n, first) in self._unconfigured.items()]
+
+    def _note_unconfigured(self, problem: DecodeProblem, out: list) -> None:
+        key = (problem.source_address, problem.message)
+        entry = self._unconfigured.get(key)
+        if entry is not None:
+            entry[0] += 1
+            return
+        self._unconfigured[key] = [1, problem.t_ns]
+        out.append(HealthEvent(problem.t_ns, "unconfigured_source",
+                               f"0x{problem.source_address:02X}",
+                               _unconfigured_text(problem.source_address, problem.message)))
 
     def snapshot(self, t_ns: int) -> HealthSnapshot:
         rms = {cid: (math.sqrt(ch.sum_sq / ch.n_res) if ch.n_res else 0.0)
@@ -552,3 +596,7 @@ class Pipeline:
         self._window_start_ns = t
         self._next_snapshot_ns = t + SNAPSHOT_PERIOD_NS
         out.append(self.snapshot(t))
+
+
+def _unconfigured_text(source_address: int, message: str) -> str:
+    return f"0x{source_address:02X} sends {message} but is not configured"
