@@ -76,8 +76,9 @@ from airbrake_diag.vehicle import BusConfig, VehicleConfig
 #: Interfaces the daemon opens with settings of its own: SocketCAN (error frames on, a larger
 #: receive buffer, link checks) and python-can's in-process ``virtual`` bus (tests). Any other
 #: python-can interface (``can.VALID_INTERFACES``) is opened with the config's bitrate and
-#: the caller's options. ``udp_multicast`` sends to the LAN: only in a private namespace.
+#: the caller's options, except these (it sends every frame to the LAN).
 SUPPORTED_INTERFACES = ("socketcan", "virtual")
+REFUSED_INTERFACES = {"udp_multicast": "it sends every frame to the LAN"}
 #: Longest a ``recv`` blocks [s]: how soon the receive thread sees a stop request.
 RECV_TIMEOUT_S = 0.1
 #: On a quiet bus the pipeline is ticked this often [s] so that timeouts fire.
@@ -183,6 +184,9 @@ def open_bus(bus: BusConfig, options: dict[str, Any] | None = None) -> Any:
     import can  # python-can is imported only where a bus is opened
 
     options = dict(options or {})
+    if bus.interface in REFUSED_INTERFACES:
+        raise ConfigError(f"interface {bus.interface!r} is not supported by the daemon: "
+                          f"{REFUSED_INTERFACES[bus.interface]}")
     if bus.interface == "socketcan":
         kwargs = {"receive_own_messages": False, "local_loopback": True, "fd": False,
                   "ignore_rx_error_frames": False, **options}
@@ -480,6 +484,9 @@ class Daemon:
                  stream: Any = None) -> None:
         self.vehicle = vehicle
         self.bus_config = vehicle.bus
+        if self.bus_config.interface in REFUSED_INTERFACES:
+            raise ConfigError(f"interface {self.bus_config.interface!r} is not supported by "
+                              f"the daemon: {REFUSED_INTERFACES[self.bus_config.interface]}")
         if bus_factory is None and self.bus_config.interface not in SUPPORTED_INTERFACES:
             import can
 

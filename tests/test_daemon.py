@@ -472,4 +472,5 @@ def test_run_refuses_to_overwrite_a_log(tmp_path, capsys):
 
 def test_run_rejects_interfaces_that_reach_the_network(capsys):
     assert main(["run", "--interface", "udp_multicast", "--duration", "1"]) == 2
-    assert "invalid choice: 'udp_multicast'" in capsys.readouterr().err
+    assert "'udp_multicast' is refused: it sends every frame to the LAN" in \
+        capsys.readouterr().err

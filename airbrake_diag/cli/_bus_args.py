@@ -73,14 +73,21 @@ def _value(text: str) -> Any:
 
 
 def known_interfaces() -> list[str]:
-    """Every interface name python-can accepts here (plugins included)."""
+    """Every interface name python-can accepts here (plugins included), but those the
+    daemon refuses (:data:`airbrake_diag.daemon.REFUSED_INTERFACES`)."""
     import can
 
-    return sorted(can.VALID_INTERFACES)
+    from airbrake_diag.daemon import REFUSED_INTERFACES
+
+    return sorted(set(can.VALID_INTERFACES) - set(REFUSED_INTERFACES))
 
 
 def check_interface(name: str) -> None:
     """ConfigError naming the known interfaces if python-can does not know ``name``."""
+    from airbrake_diag.daemon import REFUSED_INTERFACES
+
+    if name in REFUSED_INTERFACES:
+        raise ConfigError(f"interface {name!r} is refused: {REFUSED_INTERFACES[name]}")
     names = known_interfaces()
     if name not in names:
         raise ConfigError(f"interface {name!r} is not a python-can interface; use one of "
@@ -119,6 +126,7 @@ def choose_bus(args: argparse.Namespace, bus_config: Any) -> BusChoice:
         return BusChoice(cfg, options, "the command line")
     pc = python_can_config()
     if pc is not None:
+        check_interface(str(pc["interface"]))
         extra = {k: v for k, v in pc.items() if k not in ("interface", "channel", "bitrate")}
         cfg = dataclasses.replace(
             bus_config, interface=str(pc["interface"]),
