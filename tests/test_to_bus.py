@@ -70,27 +70,42 @@ def _replay(capsys, *argv) -> tuple[int, str, str]:
     return code, out, err
 
 
-def test_paced_by_the_logs_timing_by_default_and_fast_on_request(two_seconds, capsys):
+def _play(capsys, path, *extra) -> list[tuple[float, can.Message]]:
+    ch = _channel()
+    rx = Receiver(ch)
+    code, out, err = _replay(capsys, path, "--to-bus", "--interface", "virtual", "--channel",
+                             ch, *extra)
+    got = rx.close()
+    assert code == 0, err
+    assert f"sent {len(got)} frames" in out
+    return got
+
+
+def test_paced_by_the_logs_timing_by_default(two_seconds, capsys):
     path, frames = two_seconds
-    spans = {}
-    for mode in ("paced", "fast"):
-        ch = _channel()
-        rx = Receiver(ch)
-        extra = ["--fast"] if mode == "fast" else []
-        code, out, err = _replay(capsys, path, "--to-bus", "--interface", "virtual",
-                                 "--channel", ch, *extra)
-        got = rx.close()
-        assert code == 0, err
-        assert f"sent {len(frames)} frames" in out
-        assert [(m.arbitration_id, bytes(m.data)) for _, m in got] == [
-            (f.arbitration_id, f.data) for f in frames]
-        spans[mode] = got[-1][0] - got[0][0]
+    got = _play(capsys, path)
+    assert [(m.arbitration_id, bytes(m.data)) for _, m in got] == [
+        (f.arbitration_id, f.data) for f in frames]
+    span = got[-1][0] - got[0][0]
     log_s = (frames[-1].t_ns - frames[0].t_ns) * 1e-9
-    print(f"\n--to-bus: a {log_s:.3f} s log took {spans['paced']:.3f} s paced "
-          f"({spans['paced'] - log_s:+.3f} s), {spans['fast']:.3f} s with --fast")
-    assert spans["paced"] >= log_s - 0.1   # never ahead of the log (arrival jitter aside)
-    assert spans["paced"] < log_s + 10.0           # generous: a loaded machine
-    assert spans["fast"] < spans["paced"] / 2
+    print(f"\n--to-bus: a {log_s:.3f} s log took {span:.3f} s paced ({span - log_s:+.3f} s, "
+          f"first to last frame received)")
+    assert span >= log_s - 0.1    # never ahead of the log (arrival jitter aside)
+    assert span < log_s + 10.0    # generous: a loaded machine
+
+
+def test_fast_is_not_paced(tmp_path, capsys):
+    """200 frames spread over 60 s of log: paced that would take a minute."""
+    frames = [dataclasses.replace(f, t_ns=1_700_000_000_000_000_000 + k * 300_000_000)
+              for k, f in enumerate(list(CandumpReader(LOG))[:200])]
+    path = tmp_path / "sparse.log"
+    write_candump(path, frames)
+    started = time.monotonic()
+    got = _play(capsys, path, "--fast")
+    took = time.monotonic() - started
+    print(f"\n--to-bus --fast: 60 s of log (200 frames) in {took:.2f} s")
+    assert [bytes(m.data) for _, m in got] == [f.data for f in frames]
+    assert took < 30.0
 
 
 def test_map_sends_each_logged_channel_to_its_bus_and_drops_the_unmapped(tmp_path, capsys):
