@@ -45,7 +45,8 @@ def test_the_committed_logs_are_there():
             "pushrod_50mm.mcap", "restricted_flow_0.5.mcap", "leak_6psi_min.mcap",
             "low_supply_55.mcap", "perturbed_5pct.mcap", "sensor_stuck_dropouts.mcap",
             "fault_free_90.log"} <= names
-    assert sum(p.stat().st_size for p in LOGS) < 8 * 2**20  # a few MB in all
+    # a few MB in all (12 MiB with the three truck_longhose logs of the independent plant)
+    assert sum(p.stat().st_size for p in LOGS) < 12 * 2**20
 
 
 @pytest.fixture(scope="module")

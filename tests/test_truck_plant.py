@@ -217,3 +217,45 @@ def test_a_leak_given_as_a_rate_leaks_at_that_rate(params):
 def test_bad_structure_is_a_clear_error(params, field, value):
     with pytest.raises(ScenarioError, match=field):
         replace(bench_truck(params), **{field: value})
+
+
+def test_committed_longhose_logs_commission_and_show_the_push_rod():
+    """The committed "different truck" logs (replay_logs/make_truck_logs.py): commissioned on
+    the healthy log with the stated 38 mm, the healthy pair log raises nothing and reads
+    ~38 mm, the 57 mm push rod raises PUSHROD_OUT_OF_ADJUSTMENT; uncommissioned the healthy
+    log raises no parameter fault (the truck is not Table I's, which is not a fault)."""
+    commissioning = pytest.importorskip("airbrake_diag.diagnostics.commissioning")
+    from pathlib import Path
+
+    from airbrake_diag.diagnostics.engine import Diagnostics
+    from airbrake_diag.diagnostics.faults import FaultEdge
+    from airbrake_diag.replay import open_frames
+
+    logs = Path(__file__).resolve().parents[1] / "replay_logs"
+    vehicle = load_vehicle()
+
+    def frames(name):
+        src = open_frames(logs / name)
+        return list(getattr(src, "frames", src))
+
+    baseline = commissioning.commission_frames(
+        vehicle, frames("truck_longhose_commission.mcap"), stated_stroke_mm={"front_left": 38.0})
+
+    def diagnose(name, base):
+        pipe, diag, raised = Pipeline(vehicle), Diagnostics(vehicle, baseline=base), set()
+        fr = frames(name)
+        for f in fr:
+            raised |= {r.code for r in diag.consume(pipe.step(f))
+                       if type(r) is FaultEdge and r.raised}
+        raised |= {r.code for r in diag.finish(fr[-1].t_ns) if type(r) is FaultEdge and r.raised}
+        return raised, diag.estimates()["front_left"]
+
+    raised, est = diagnose("truck_longhose_healthy.mcap", baseline)
+    assert raised == set()
+    assert abs(est["stroke_mm"] - 38.0) < 3.8
+    raised, est = diagnose("truck_longhose_pushrod57.mcap", baseline)
+    assert "PUSHROD_OUT_OF_ADJUSTMENT" in raised
+    assert est["stroke_mm"] > 50.8
+    # uncommissioned, the healthy long-hose truck is not taken for a faulty brake
+    raised, _ = diagnose("truck_longhose_healthy.mcap", None)
+    assert not raised & {"PUSHROD_OUT_OF_ADJUSTMENT", "RESTRICTED_FLOW", "LEAK"}
