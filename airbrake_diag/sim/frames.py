@@ -124,13 +124,14 @@ def encode_frames(vehicle: VehicleConfig, inputs: InputSeries, truth_t: dict[str
         else:
             arb, data = codec.encode_supply(supply_kpa[i], i)
             frames.append((ts_ns, 1, RawFrame(ts_ns, arb, data)))
+    # the sample rate of the schedule slots (once: a median per frame cost O(n^2))
+    per_s = 1.0 / np.median(np.diff(inputs.t_s)) if n > 1 else 0.0
     for k, c in enumerate(chambers):
         ts, values = measured[c.id]
         for j in range(len(ts)):
             t_ns = t0 + int(round((ts[j] - inputs.t_s[0]) * 1e9))
             # counter from the schedule slot so that a dropout shows as a counter jump
-            slot = int(round((ts[j] - truth_t[c.id][0]) * (1.0 / np.median(np.diff(
-                inputs.t_s))))) if n > 1 else j
+            slot = int(round((ts[j] - truth_t[c.id][0]) * per_s)) if n > 1 else j
             arb, data = codec.encode_chamber(float(values[j]), slot, c.source_address)
             frames.append((t_ns, 2 + k, RawFrame(t_ns, arb, data)))
     frames.sort(key=lambda x: (x[0], x[1]))
