@@ -23,9 +23,11 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from airbrake_diag.bounds import CAN_EFF_MASK, CAN_MAX_DLEN, T_MAX_NS, Rejects
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.errors import ConfigError, LogFormatError
 from airbrake_diag.io import mcap_log
+from airbrake_diag.io.baseline_file import baseline_for_vehicle, baseline_from_json
 from airbrake_diag.io.candump import CandumpReader, CandumpStats
 from airbrake_diag.io.diag_log import DiagLogWriter
 from airbrake_diag.io.mcap_log import McapLog
@@ -58,6 +60,9 @@ class ReplaySummary:
     snapshot : the pipeline's health at the last frame (counters, residual RMS per chamber).
     diagnostics : the diagnostics summary (faults, applications, per-chamber estimates), None
         when the replay ran without the diagnostics stage.
+    rejected : frames left out as out of bounds (:mod:`airbrake_diag.bounds`): a time outside
+        1970..2100, more than 8 data bytes, an impossible id. Never fed to the pipeline or
+        the log.
     """
 
     frames: int
@@ -70,6 +75,7 @@ class ReplaySummary:
     sent: int = 0
     snapshot: HealthSnapshot | None = None
     diagnostics: dict | None = None
+    rejected: int = 0
 
 
 class _Pacer:
@@ -112,9 +118,11 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
                   progress_every: int = PROGRESS_EVERY_FRAMES,
                   diagnostics: Diagnostics | None = None,
                   on_diagnostics: Callable[[list, int], None] | None = None,
-                  on_records: Callable[[list], None] | None = None) -> ReplaySummary:
+                  on_records: Callable[[list], None] | None = None,
+                  rejects: Rejects | None = None) -> ReplaySummary:
     """Run ``frames`` through ``pipeline`` (and its records through ``diagnostics``); write
-    frames and records to ``log``.
+    frames and records to ``log``. A frame out of bounds (:mod:`airbrake_diag.bounds`) is
+    counted in ``rejects`` and goes nowhere.
 
     Parameters
     ----------
@@ -156,8 +164,16 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
     n = 0
     first = last = None
     next_progress = progress_every if progress is not None else -1
+    if rejects is None:
+        rejects = Rejects()
+    rejected0 = rejects.total
     wall0 = clock()
     for frame in frames:
+        t = frame.t_ns
+        if not (0 <= t <= T_MAX_NS and len(frame.data) <= CAN_MAX_DLEN
+                and 0 <= frame.arbitration_id <= CAN_EFF_MASK and type(t) is int) and \
+                not rejects.check(frame, f"frame {n + 1}"):
+            continue
         if pacer is not None:
             pacer.wait(frame.t_ns)
         if send is not None:
@@ -201,7 +217,10 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
         realtime_factor=duration / wall if wall > 0 else math.inf,
         sent=n if bus is not None else 0,
         snapshot=pipeline.snapshot(last) if last is not None else None,
-        diagnostics=diagnostics.summary() if diagnostics is not None else None)
+        diagnostics=(dict(diagnostics.summary(),
+                          unconfigured_sources=pipeline.unconfigured_sources())
+                     if diagnostics is not None else None),
+        rejected=rejects.total - rejected0)
 
 
 def _count(per_type: dict[str, int], records: list) -> None:
@@ -286,6 +305,8 @@ class FrameSource:
     total: int | None = None
     candump_stats: CandumpStats | None = None
     metadata: dict[str, dict] = field(default_factory=dict)
+    #: Frames the reader (MCAP) or the replay left out as out of bounds.
+    rejects: Rejects = field(default_factory=Rejects)
 
 
 def open_frames(path: str | Path) -> FrameSource:
@@ -305,8 +326,9 @@ def open_frames(path: str | Path) -> FrameSource:
     kind = logformats.sniff_format(path)
     if kind == "mcap":
         metadata = mcap_log.read_metadata(path)  # also checks that the file is complete
-        return FrameSource(str(path), "mcap", mcap_log.read_frames(path),
-                           mcap_log.frame_count(path), metadata=metadata)
+        rejects = Rejects()
+        return FrameSource(str(path), "mcap", mcap_log.read_frames(path, rejects=rejects),
+                           mcap_log.frame_count(path), metadata=metadata, rejects=rejects)
     if kind == "candump":
         reader = CandumpReader(path)
         return FrameSource(str(path), "candump", _checked_candump(reader), None,
@@ -363,10 +385,15 @@ def vehicle_from_metadata(metadata: dict[str, dict], origin: str
             target = root / rel
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_text(text)
-        vehicle = load_vehicle(root / "vehicle.toml")
+        vehicle = load_vehicle(root / "vehicle.toml", with_baseline=False)
         # the temporary files go: the DBC text travels with the vehicle for the new log
-        return dataclasses.replace(vehicle, path=f"{origin}#vehicle_config",
-                                   dbc_path=f"{origin}#dbc"), dbc_text
+        vehicle = dataclasses.replace(vehicle, path=f"{origin}#vehicle_config",
+                                      dbc_path=f"{origin}#dbc")
+    embedded = metadata.get("baseline", {}).get("json")
+    if embedded is not None:
+        vehicle = dataclasses.replace(vehicle, baseline=baseline_from_json(
+            embedded, f"{origin}#baseline ({metadata['baseline'].get('origin', '')})"))
+    return vehicle, dbc_text
 
 
 def replay_file(in_path: str | Path, out_path: str | Path | None,
@@ -377,10 +404,13 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
                 compression: str = "zstd", diagnostics: bool = False,
                 on_diagnostics: Callable[[list, int], None] | None = None,
                 on_records: Callable[[list], None] | None = None,
+                baseline: str | Path | None = None,
                 ) -> tuple[ReplaySummary, FrameSource, VehicleConfig]:
     """Replay the log ``in_path`` into a new MCAP ``out_path`` (and/or onto ``bus``).
 
-    Without ``vehicle``, an MCAP's embedded vehicle config is used, else the bench default.
+    Without ``vehicle``, an MCAP's embedded vehicle config (and the baseline stored with it)
+    is used, else the bench default. ``baseline``: a baseline file (or "table1") to diagnose
+    with instead of the one the vehicle config names.
     ``diagnostics``: run the diagnostics stage (EKF, applications, faults) too (the CLI's
     default; off here so that callers measuring the issue-3 pipeline get it alone).
     """
@@ -397,6 +427,8 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
             vehicle, dbc_text = embedded
         else:
             vehicle = load_vehicle(None)
+    if baseline is not None:
+        vehicle = dataclasses.replace(vehicle, baseline=baseline_for_vehicle(vehicle, baseline))
     extra = {"source": "replay", "replayed_from": str(in_path), "input_format": source.kind}
 
     def run(log: McapLog | None) -> ReplaySummary:
@@ -404,7 +436,8 @@ def replay_file(in_path: str | Path, out_path: str | Path | None,
                                 realtime=realtime, clock=clock, sleep=sleep,
                                 progress=progress, total=source.total,
                                 diagnostics=Diagnostics(vehicle) if diagnostics else None,
-                                on_diagnostics=on_diagnostics, on_records=on_records)
+                                on_diagnostics=on_diagnostics, on_records=on_records,
+                                rejects=source.rejects)
         if summary.frames == 0:
             raise LogFormatError(_no_frames_message(in_path, source))
         return summary

@@ -16,6 +16,7 @@ one line ``FILE: key.path: what is wrong``; :class:`ConfigProblems` (a
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import os
@@ -29,6 +30,7 @@ import cantools
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from airbrake_diag.canbus.j1939 import PGN_MASK
+from airbrake_diag.diagnostics.baseline import TABLE1 as TABLE1_BASELINE
 from airbrake_diag.errors import ConfigError
 from airbrake_diag.model.params import ModelParams, load_params
 
@@ -195,6 +197,9 @@ class VehicleConfig:
     baseline_path: str | None = None
     contract: str = "bench"
     relay_valves: tuple[RelayValveConfig, ...] = ()
+    #: The commissioned baseline (airbrake_diag.diagnostics.baseline.Baseline) the config
+    #: names, loaded with it; None: uncommissioned (judged on Table I).
+    baseline: Any = field(default=None, repr=False, compare=False)
 
     def chamber_by_sa(self) -> dict[int, ChamberConfig]:
         """Chamber by source address (bench contract: one chamber per address)."""
@@ -340,6 +345,15 @@ class ConfigProblems(ConfigError):
         super().__init__(problems[0] + suffix)
 
 
+def _safe(text: object) -> str:
+    """``text`` with non-printable characters (C0/C1 controls, ...) escaped as ``repr`` does:
+    a file name in a message must not drive the terminal."""
+    text = str(text)
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() or c == " " else repr(c)[1:-1] for c in text)
+
+
 def _toml_value(value: Any) -> str:
     """A config value as TOML would spell it, escaped (repr) and cut to 60 characters."""
     if isinstance(value, bool):
@@ -483,13 +497,14 @@ def _read_toml(path: Path, what: str) -> tuple[str, dict]:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ConfigError(f"cannot read {what} {path}: {exc.strerror}") from exc
+        raise ConfigError(f"cannot read {what} {_safe(path)}: {exc.strerror}") from exc
     except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        raise ConfigError(f"{_safe(path)}: not UTF-8 text ({exc.reason} at byte "
+                          f"{exc.start})") from None
     try:
         return text, tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
+        raise ConfigError(f"{_safe(path)}: invalid TOML: {_safe(exc)}") from exc
 
 
 def _chamber_types(directory: Path) -> tuple[str, dict[str, _ChamberType]]:
@@ -498,10 +513,10 @@ def _chamber_types(directory: Path) -> tuple[str, dict[str, _ChamberType]]:
     if not path.is_file():
         path = config_dir() / "chamber_types.toml"
     _, data = _read_toml(path, "chamber types")
-    types = _validate(_ChamberTypesFile, data, str(path)).types
+    types = _validate(_ChamberTypesFile, data, _safe(path)).types
     problems = []
     for name, t in types.items():
-        where = f"{path}: {_key_path(('types', name))}"
+        where = f"{_safe(path)}: {_key_path(('types', name))}"
         if t.long_stroke_limit_mm is not None and t.long_stroke_limit_mm < t.standard_limit_mm:
             problems.append(f"{where}.long_stroke_limit_mm: must be >= standard_limit_mm "
                             f"({t.standard_limit_mm})")
@@ -510,7 +525,7 @@ def _chamber_types(directory: Path) -> tuple[str, dict[str, _ChamberType]]:
                             f"second, got {t.full_stroke_mm}")
     if problems:
         raise ConfigProblems(problems)
-    return str(path), types
+    return _safe(path), types
 
 
 def _sort_key(name: str) -> tuple:
@@ -628,7 +643,8 @@ def _resolve(base: Path, name: str) -> str:
     return os.path.abspath(base / name)
 
 
-def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
+def load_vehicle(path: str | Path | None = None, *, with_baseline: bool = True
+                 ) -> VehicleConfig:
     """Load and validate a vehicle config; ``None`` loads the embedded bench default.
 
     Raises
@@ -639,11 +655,17 @@ def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
     """
     p = Path(path) if path is not None else config_dir() / DEFAULT_VEHICLE
     text, data = _read_toml(p, "vehicle config")
-    src = str(p)
+    src = _safe(p)
     base = p.parent
     cfg: _VehicleFile = _validate(_VehicleFile, data, src)
     types_path, types = _chamber_types(base)
     problems = _cross_check(cfg, types, types_path, src)
+    for key, name in (("vehicle.model_config", cfg.vehicle.model_file),
+                      ("vehicle.dbc", cfg.vehicle.dbc)):
+        named = base / name
+        if not named.is_file():
+            what = "not a regular file" if named.exists() else "no such file"
+            problems.append(f"{src}: {key}: {what}: {_safe(named)} (relative to the config)")
     if problems:
         raise ConfigProblems(problems)
 
@@ -657,7 +679,8 @@ def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
     try:
         dbc = cantools.database.load_file(str(dbc_path), frame_id_mask=PGN_MASK, strict=True)
     except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
-        raise ConfigError(f"{src}: cannot load DBC {dbc_path}: {exc}") from exc
+        raise ConfigError(f"{src}: cannot load DBC {_safe(dbc_path)}: "
+                          f"{_safe(exc)}") from exc
 
     chambers = []
     for c in cfg.chambers:
@@ -675,8 +698,8 @@ def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
         id=r.id, unit=r.unit, pilot=r.pilot, control_line_volume_m3=r.control_line_volume_m3,
         control_line_delay_s=r.control_line_delay_s, crack_pressure_kpa=r.crack_pressure_kpa,
         params_path=_resolve(base, r.params)) for r in cfg.relay_valves)
-    return VehicleConfig(
-        name=veh.name if veh.name is not None else p.stem, path=src, text=text, model=model,
+    vehicle = VehicleConfig(
+        name=veh.name if veh.name is not None else p.stem, path=str(p), text=text, model=model,
         model_text=model_text, dbc_path=str(dbc_path), dbc=dbc,
         bus=BusConfig(interface=b.interface, channel=b.channel, bitrate=b.bitrate,
                       receive_queue_frames=b.receive_queue_frames,
@@ -693,5 +716,11 @@ def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
         diagnostics=DiagnosticsOutputConfig(
             dm1_broadcast=cfg.diagnostics.dm1_broadcast,
             dm1_source_address=cfg.diagnostics.dm1_source_address),
-        baseline_path=_resolve(base, veh.baseline) if veh.baseline is not None else None,
+        baseline_path=(None if veh.baseline is None else veh.baseline
+                       if veh.baseline == TABLE1_BASELINE else _resolve(base, veh.baseline)),
         contract=veh.contract, relay_valves=relay_valves)
+    if with_baseline and vehicle.baseline_path not in (None, TABLE1_BASELINE):
+        from airbrake_diag.io.baseline_file import baseline_for_vehicle
+
+        vehicle = dataclasses.replace(vehicle, baseline=baseline_for_vehicle(vehicle))
+    return vehicle

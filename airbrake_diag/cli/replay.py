@@ -40,6 +40,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", metavar="VEHICLE.toml",
                         help="vehicle config (default: the one stored in an MCAP log, else "
                              "configs/vehicle_bench.toml)")
+    parser.add_argument("--baseline", metavar="BASELINE.json",
+                        help="commissioned baseline to diagnose against (airbrake-diag "
+                             "commission), or 'table1'; default: the one the vehicle config "
+                             "names (or the log stores), else uncommissioned")
     parser.add_argument("--realtime", action="store_true",
                         help="pace the frames by their timestamps")
     parser.add_argument("--summary", metavar="OUT.json",
@@ -163,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
                                             diagnostics=not args.no_diagnostics,
                                             on_diagnostics=printer,
                                             on_records=(live.sink.publish_many
-                                                        if live.sink else None))
+                                                        if live.sink else None),
+                                            baseline=args.baseline)
         if bus is not None:
             summary = dataclasses.replace(summary, sent=_play_again(args, bus))
         if live.sink is not None and args.linger > 0:
@@ -182,6 +187,9 @@ def run(args: argparse.Namespace) -> int:
     stats = source.candump_stats
     if stats is not None and stats.skipped:
         print(f"airbrake-diag replay: {args.input}: {stats.summary()}", file=sys.stderr)
+    if source.rejects.total:  # out of bounds (airbrake_diag.bounds): left out, counted
+        print(f"airbrake-diag replay: {args.input}: {source.rejects.summary()}",
+              file=sys.stderr)
     if vehicle is None:
         where = "stored in the log" if used.path.endswith("#vehicle_config") else "default"
         print(f"vehicle ({where}): {used.name}")
@@ -219,7 +227,7 @@ class EdgePrinter:
 
 def diagnostics_lines(diag: dict) -> list[str]:
     """Readable lines: applications with FMVSS verdicts, final estimates, faults."""
-    lines = []
+    lines = [baseline_line(diag.get("baseline"))]
     apps = diag["applications"]
     if apps:
         lines.append(f"applications: {len(apps)}")
@@ -231,12 +239,9 @@ def diagnostics_lines(diag: dict) -> list[str]:
                          f"psig, apply {apply_t} ({a['apply_verdict']}), release {rel_t} "
                          f"({a['release_verdict']}){fit}")
     for cid, e in diag["chambers"].items():
-        leak = (f"leak {e['leak_psi_min_at_90psi']:.1f} +- {e['leak_sigma_psi_min']:.1f} "
-                f"psi/min" if e["leak_observable"] else "leak not observable (no reservoir "
-                                                         "signal)")
-        lines.append(f"estimates {cid}: stroke {e['stroke_mm']:.1f} +- "
-                     f"{e['stroke_sigma_mm']:.1f} mm (limit {e['stroke_limit_mm']:.1f}), "
-                     f"flow scale {e['flow_scale']:.2f} +- {e['flow_sigma']:.2f}, {leak}")
+        lines.extend(chamber_lines(cid, e))
+    for u in diag.get("unconfigured_sources", []):
+        lines.append(f"unconfigured: {u['text']} ({u['frames']} frames)")
     faults = diag["faults"]
     if not faults:
         lines.append("faults: none")
@@ -246,6 +251,48 @@ def diagnostics_lines(diag: dict) -> list[str]:
         lines.append(f"fault {f['code']} {f['chamber'] or ''} ({f['severity']}): raised at "
                      f"{f['raised_at_s']:.2f} s, {cleared}")
     return lines
+
+
+def baseline_line(info: dict | None) -> str:
+    """``baseline: commissioned (FILE, made AT)`` or ``baseline: uncommissioned ...``."""
+    if not info or info.get("status") != "commissioned":
+        return ("baseline: uncommissioned (judged on Table I: stroke and flow differences are "
+                "reported, not faulted; commission the truck to diagnose them)")
+    return f"baseline: commissioned ({info['origin']}, made {info['created_at']})"
+
+
+def chamber_lines(cid: str, e: dict) -> list[str]:
+    """One chamber's status and estimates (a silent chamber says so)."""
+    head = f"chamber {cid} (0x{e['source_address']:02X}): {e['status'].upper()}"
+    if e.get("active_faults"):
+        head += " " + ", ".join(e["active_faults"])
+    out = [head]
+    if "stroke_mm" not in e:
+        out.append(f"  not assessed: {e['frames']} frames received")
+        return out
+    leak = (f"leak {e['leak_psi_min_at_90psi']:.1f} +- {e['leak_sigma_psi_min']:.1f} "
+            f"psi/min" if e["leak_observable"] else "leak not observable (no reservoir "
+                                                     "signal)")
+    if e.get("stroke_fits"):
+        stroke = (f"stroke {e['stroke_mm']:.1f} +- {e['stroke_sigma_mm']:.1f} mm (limit "
+                  f"{e['stroke_limit_mm']:.1f})")
+        if "stroke_range_mm" in e:
+            lo, hi = e["stroke_range_mm"]
+            stroke += f" with Table I's dead volume ({lo:.0f}-{hi:.0f} mm for any hose)"
+        flow = f"flow scale {e['flow_scale']:.2f} +- {e['flow_sigma']:.2f}"
+        sp = e.get("spread")
+        if sp and sp["n"] > 1:
+            s = sp["stroke_mm"]
+            stroke += f", {sp['n']} fits {s[0]:.1f}-{s[2]:.1f} mm"
+    else:
+        stroke, flow = "stroke not assessed (no accepted application fit)", ""
+    out.append("  estimates: " + ", ".join(x for x in (stroke, flow, leak) if x))
+    if e.get("poor_fits"):
+        out.append(f"  {e['poor_fits']} application fit(s) rejected: residual above "
+                   f"{e['fit_gate_kpa']:.1f} kPa")
+    for d in e.get("baseline_differences", []):
+        out.append(f"  differs from Table I: {d}")
+    return out
 
 
 def write_summary_json(path: str, summary, source: str) -> None:

@@ -41,6 +41,13 @@ from airbrake_diag.diagnostics.applications import (
     ApplicationDetector,
     TimingCriteria,
 )
+from airbrake_diag.diagnostics.baseline import (
+    TABLE1,
+    Baseline,
+    ChamberBaseline,
+    table1_baseline,
+    uncommissioned,
+)
 from airbrake_diag.diagnostics.estimator import ChamberEstimator, Estimate, EstimatorConfig
 from airbrake_diag.diagnostics.faults import FaultEdge, FaultManager, load_catalogue
 from airbrake_diag.diagnostics.leakage import (
@@ -48,7 +55,8 @@ from airbrake_diag.diagnostics.leakage import (
     leak_from_slope,
     supply_is_reservoir,
 )
-from airbrake_diag.diagnostics.transient_fit import TransientFit, fit_transient
+from airbrake_diag.diagnostics.robust import FitEntry, FitWindow
+from airbrake_diag.diagnostics.transient_fit import Transient, TransientFit, fit_transient
 from airbrake_diag.errors import ConfigError
 from airbrake_diag.records import (
     ChamberEstimate,
@@ -61,6 +69,9 @@ from airbrake_diag.units import PSI_PA
 from airbrake_diag.vehicle import VehicleConfig, config_dir
 
 _PSI_KPA = PSI_PA / 1000.0
+
+#: ``Diagnostics(baseline=FROM_VEHICLE)``: the baseline the vehicle config names.
+FROM_VEHICLE = object()
 
 #: Per-chamber faults that explain a model mismatch (MODEL_MISMATCH is not raised with them).
 EXPLAINING = ("LEAK", "PUSHROD_OUT_OF_ADJUSTMENT", "RESTRICTED_FLOW", "SENSOR_STALE",
@@ -81,8 +92,18 @@ class DecisionConfig:
     nis_cusum_drift: float = 4.0
     nis_cusum_threshold: float = 100.0
     time_eval_period_s: float = 0.01
-    parameter_jump_nis: float = 25.0         # a per-application measurement this far off
-                                             # (NIS) resets the parameter to its prior
+    parameter_jump_nis: float = 25.0         # a per-application leak measurement this far
+                                             # off (NIS) resets the leak to its prior
+    missing_after_s: float = 2.0             # a configured chamber unheard this long after
+                                             # the first record: SENSOR_MISSING
+    fit_gate_floor_kpa: float = 6.0          # a fit residual (RMS) above the largest of these
+    fit_gate_noise_multiple: float = 10.0    # is not evidence: x the measured sensor noise,
+    fit_gate_baseline_multiple: float = 3.0  # x the commissioning fit's residual
+    robust_window: int = 5                   # stroke/flow: median of the last fits
+    change_k_sigma: float = 3.0              # two fits in a row this far (model sigma) on one
+                                             # side of the median: a change, the window restarts
+    uncommissioned_volume_range: tuple[float, float] = (0.6, 3.0)  # plausible V_o1 / Table I
+    baseline_difference_flow: float = 0.3    # uncommissioned |flow - 1| above: a difference
 
 
 @dataclass(frozen=True)
@@ -106,6 +127,8 @@ class EvidenceConfig:
     leak_model_sigma_psi_min: float = 0.3
     supply_kind: str = "auto"                # auto | reservoir | regulated
     reservoir_min_drop_kpa: float = 2.0
+    fit_preload_range: float = 0.25          # per-application preload free within +-25 %
+    noise_window: int = 400                  # rest samples kept to measure the sensor noise
 
 
 @dataclass(frozen=True)
@@ -178,6 +201,8 @@ class ApplicationReport:
     fit_stroke_mm: float | None = None
     fit_flow_scale: float | None = None
     fit_rms_kpa: float | None = None
+    fit_pushout_kpa: float | None = None
+    fit_accepted: bool | None = None
     leak_observed_psi_min: float | None = None
     leak_observed_sigma: float | None = None
     hold_s: float | None = None
@@ -206,7 +231,8 @@ class ApplicationReport:
             "flow_scale": self.flow_scale, "flow_sigma": self.flow_sigma,
             "leak_psi_min": self.leak_psi_min, "leak_sigma_psi_min": self.leak_sigma_psi_min,
             "fit_stroke_mm": self.fit_stroke_mm, "fit_flow_scale": self.fit_flow_scale,
-            "fit_rms_kpa": self.fit_rms_kpa,
+            "fit_rms_kpa": self.fit_rms_kpa, "fit_pushout_kpa": self.fit_pushout_kpa,
+            "fit_accepted": self.fit_accepted,
             "leak_observed_psi_min": self.leak_observed_psi_min,
             "leak_observed_sigma": self.leak_observed_sigma, "hold_s": self.hold_s,
         }
@@ -253,10 +279,20 @@ class _Hold:
 class _ChamberDiag:
     """The diagnostics state of one chamber."""
 
-    def __init__(self, chamber, params, cfg: DiagnosticsConfig) -> None:
+    def __init__(self, chamber, params, cfg: DiagnosticsConfig,
+                 baseline: ChamberBaseline | None = None) -> None:
         self.id = chamber.id
         self.config = chamber
         self.params = params
+        self.baseline = baseline
+        self.delay_s = baseline.delay_s if baseline is not None else 0.0
+        # accepted per-application fits (stroke [mm], flow [-], preload [N], their variances)
+        self.fits = FitWindow(cfg.decisions.robust_window, cfg.decisions.change_k_sigma)
+        self.n_poor_fits = 0
+        self.last_fit_rms_kpa: float | None = None
+        self.rest: deque = deque(maxlen=max(int(cfg.evidence.noise_window), 8))
+        self.transients: list[Transient] | None = None
+        self.differences: dict[str, str] = {}
         self.detector = ApplicationDetector(chamber.id, cfg.criteria)
         self.est: ChamberEstimator | None = None
         self.needs_resync = False
@@ -283,20 +319,50 @@ class _ChamberDiag:
         self.n_leak_obs = 0
         self.n_resets = 0
         self.reservoir_seen = False
+        self.frames = 0
+        self.heard = False
+
+    def noise_kpa(self) -> float | None:
+        """The chamber sensor's noise [kPa, 1-sigma] measured at rest: the robust spread of
+        the sample-to-sample differences / sqrt(2); at least a 0.1 kPa quantum's 0.029."""
+        if len(self.rest) < 20:
+            return None
+        d = np.diff(np.fromiter(self.rest, dtype=np.float64))
+        mad = float(np.median(np.abs(d - np.median(d))))
+        return max(1.4826 * mad / math.sqrt(2.0), 0.1 / math.sqrt(12.0),
+                   float(np.std(d)) / math.sqrt(2.0) if mad == 0.0 else 0.0)
 
 
 class Diagnostics:
     """Estimates, applications and fault decisions for one vehicle (pure)."""
 
-    def __init__(self, vehicle: VehicleConfig, config: DiagnosticsConfig | None = None) -> None:
+    def __init__(self, vehicle: VehicleConfig, config: DiagnosticsConfig | None = None,
+                 baseline: Baseline | None | object = FROM_VEHICLE, *,
+                 capture_transients: bool = False
+                 ) -> None:
+        """``baseline``: the truck's commissioned values (default: the one the vehicle
+        config names, ``vehicle.baseline``; None: judged on Table I, "uncommissioned").
+        ``capture_transients``: keep every fitted application's transient
+        (:attr:`transients`, for commissioning)."""
         self.vehicle = vehicle
         self.cfg = config or load_diagnostics_config()
+        if baseline is FROM_VEHICLE:
+            baseline = vehicle.baseline
+            if baseline is None and vehicle.baseline_path == TABLE1:
+                baseline = table1_baseline(vehicle)
+        self.baseline = baseline
         self.catalogue = load_catalogue(self.cfg.catalogue_path or
                                         config_dir() / "faults.toml")
         self.faults = FaultManager(self.catalogue, tuple(c.id for c in vehicle.chambers))
         self._p_atm = vehicle.model.flow.p_atm_pa
-        self._chambers = {c.id: _ChamberDiag(c, vehicle.model_for(c), self.cfg)
-                          for c in vehicle.chambers}
+        self._chambers = {}
+        for c in vehicle.chambers:
+            cb = baseline.for_chamber(c.id) if baseline is not None else None
+            params = vehicle.model_for(c)
+            self._chambers[c.id] = _ChamberDiag(
+                c, cb.apply_to(params) if cb is not None else params, self.cfg, cb)
+            if capture_transients:
+                self._chambers[c.id].transients = []
         self._force_n = 0.0
         self._plunger_mm = 0.0
         self._supply_kpa: float | None = None
@@ -342,7 +408,10 @@ class Diagnostics:
     def finish(self, t_ns: int | None = None) -> list:
         """Close open applications at the end of a log (``complete`` False)."""
         out: list = []
+        end = t_ns if t_ns is not None else self._t_seen_ns
         for cd in self._chambers.values():
+            if not cd.heard and end is not None:
+                self._missing(cd, end, out)   # however short the log: silence is not health
             t = t_ns if t_ns is not None else (cd.last_estimate.t_ns if cd.last_estimate
                                                else None)
             if t is None:
@@ -367,24 +436,64 @@ class Diagnostics:
         return self._t_seen_ns
 
     def estimates(self) -> dict[str, dict]:
-        """Per-chamber final estimates with sigma (leak at 90 psig, psi/min)."""
+        """Every configured chamber with a status and, where it was heard, its estimates.
+
+        ``status``: "silent" (never heard, or stale now), "fault" (a red fault active),
+        "warning" (an amber one), "not_assessed" (heard, but no application gave accepted
+        stroke/flow evidence), "ok". Stroke [mm] and flow [-] are the median of the last
+        accepted fits (``spread``: min, median and max over them); leak at 90 psig
+        [psi/min]. ``commissioned``: judged against a baseline; else ``baseline_differences``
+        lists what differs from Table I.
+        """
+        active: dict[str, list] = {}
+        for f in self.faults.active():
+            if f.chamber_id is not None:
+                active.setdefault(f.chamber_id, []).append(f)
         out = {}
         for cid, cd in self._chambers.items():
-            if cd.est is None:
-                continue
-            p = cd.est.parameters()
-            out[cid] = {
-                "stroke_mm": p["stroke_mm"], "stroke_sigma_mm": p["stroke_sigma"],
+            faults = active.get(cid, [])
+            codes = {f.code for f in faults}
+            if not cd.heard or codes & {"SENSOR_MISSING", "SENSOR_STALE"}:
+                status = "silent"
+            elif any(f.severity == "red" for f in faults):
+                status = "fault"
+            elif faults:
+                status = "warning"
+            elif not cd.fits and not cd.n_leak_obs:
+                status = "not_assessed"
+            else:
+                status = "ok"
+            item: dict = {
+                "status": status, "active_faults": sorted(codes),
+                "source_address": cd.config.source_address, "frames": cd.frames,
+                "commissioned": cd.baseline is not None,
                 "stroke_limit_mm": cd.config.stroke_limit_mm,
-                "leak_psi_min_at_90psi": p["leak_psi_min"],
-                "leak_sigma_psi_min": p["leak_sigma"],
-                "flow_scale": p["flow_scale"], "flow_sigma": p["flow_sigma"],
                 "applications": cd.n_applications, "stroke_fits": cd.n_fits,
-                "leak_observations": cd.n_leak_obs,
-                "parameter_resets": cd.n_resets,
-                "leak_observable": cd.reservoir_seen,
+                "poor_fits": cd.n_poor_fits, "last_fit_rms_kpa": cd.last_fit_rms_kpa,
+                "fit_gate_kpa": self.fit_gate_kpa(cd), "noise_kpa": cd.noise_kpa(),
+                "leak_observations": cd.n_leak_obs, "parameter_resets": cd.n_resets,
+                "estimate_restarts": cd.fits.restarts, "leak_observable": cd.reservoir_seen,
             }
+            if cd.baseline is None:
+                item["baseline_differences"] = [cd.differences[k]
+                                                for k in sorted(cd.differences)]
+            if cd.est is not None:
+                p = cd.est.parameters()
+                item.update({
+                    "stroke_mm": p["stroke_mm"], "stroke_sigma_mm": p["stroke_sigma"],
+                    "leak_psi_min_at_90psi": p["leak_psi_min"],
+                    "leak_sigma_psi_min": p["leak_sigma"],
+                    "flow_scale": p["flow_scale"], "flow_sigma": p["flow_sigma"]})
+                if cd.baseline is None and cd.fits:
+                    item["stroke_range_mm"] = list(self.stroke_range_mm(p["stroke_mm"]))
+            if cd.fits:
+                item["spread"] = cd.fits.spread(cd.params.chamber.a_b_m2)
+            out[cid] = item
         return out
+
+    def baseline_info(self) -> dict:
+        """Which baseline the diagnostics use (the ``baseline`` field of summaries)."""
+        return self.baseline.describe() if self.baseline is not None else uncommissioned()
 
     def summary(self) -> dict:
         """``faults``, ``applications`` and per-chamber ``chambers`` estimates (JSON-ready);
@@ -403,9 +512,18 @@ class Diagnostics:
                 open_by_key[key] = item
             elif key in open_by_key:
                 open_by_key.pop(key)["cleared_at_s"] = (e.t_ns - t0) * 1e-9
-        return {"faults": faults,
+        return {"baseline": self.baseline_info(), "faults": faults,
                 "applications": [a.as_dict(t0) for a in self.applications],
                 "chambers": self.estimates()}
+
+    @property
+    def transients(self) -> dict[str, list[Transient]]:
+        """The fitted applications' transients per chamber (``capture_transients``)."""
+        return {cid: list(cd.transients or []) for cid, cd in self._chambers.items()}
+
+    def noise_kpa(self, chamber_id: str) -> float | None:
+        """The chamber sensor's measured noise [kPa] (None before enough rest samples)."""
+        return self._chambers[chamber_id].noise_kpa()
 
     # ----------------------------------------------------------------- inputs
     def _first(self, t_ns: int) -> None:
@@ -460,6 +578,8 @@ class Diagnostics:
             return
         if cd is None:
             return
+        if ev.kind != "stale":
+            self._heard(cd, ev.t_ns, out)   # a frame arrived, even a bad one
         if ev.kind == "stale":
             cd.stale = True
         elif ev.kind == "fresh":
@@ -479,7 +599,9 @@ class Diagnostics:
         if cd is None:
             return
         z = e.measured_kpa
+        self._heard(cd, t, out)
         cd.last_t_ns = t
+        cd.frames += 1
         supply_kpa = self._supply_kpa if self._supply_kpa is not None else e.supply_kpa
         supply_pa = self._p_atm + max(supply_kpa, 0.0) * 1e3
         t_s = t * 1e-9
@@ -512,6 +634,8 @@ class Diagnostics:
         if start is None:
             cd.pre.append(sample)
             cd.app_start_ns = None
+            if z < self.cfg.ekf_rest_kpa:
+                cd.rest.append(z)
         else:
             if cd.app_start_ns != start:
                 self._start_application(cd, start)
@@ -588,14 +712,46 @@ class Diagnostics:
         arr = np.array(buf)
         if arr[0, 4] > ev.fit_max_start_kpa:
             return None
+        if cd.transients is not None:
+            cd.transients.append(Transient(arr[:, 0].copy(), arr[:, 1].copy(),
+                                           arr[:, 2].copy(), arr[:, 3].copy(),
+                                           arr[:, 4].copy()))
         p = cd.est.parameters()
+        k0 = cd.params.chamber.f_kbi_n
         fit = fit_transient(cd.params, arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4],
                             (p["stroke_mm"], p["flow_scale"]),
                             (self.cfg.estimator.stroke_min_mm, self.cfg.estimator.stroke_max_mm),
                             (self.cfg.estimator.flow_min, self.cfg.estimator.flow_max),
-                            leak_area_m2=cd.est.leak_area_m2, dt_s=ev.fit_dt_s)
+                            leak_area_m2=cd.est.leak_area_m2, dt_s=ev.fit_dt_s,
+                            preload_bounds_n=(k0 * (1.0 - ev.fit_preload_range),
+                                              k0 * (1.0 + ev.fit_preload_range)),
+                            delay_s=cd.delay_s)
         self.n_fit_runs += fit.n_model_runs
         return fit
+
+    def fit_gate_kpa(self, cd: _ChamberDiag) -> float:
+        """The largest fit residual [kPa RMS] that is still evidence for stroke and flow:
+        the floor, a multiple of the measured sensor noise, and for a commissioned chamber a
+        multiple of its commissioning fit's residual (the model error of this truck)."""
+        d = self.cfg.decisions
+        gate = d.fit_gate_floor_kpa
+        noise = cd.noise_kpa()
+        if noise is not None:
+            gate = max(gate, d.fit_gate_noise_multiple * noise)
+        if cd.baseline is not None and math.isfinite(cd.baseline.rms_kpa):
+            gate = max(gate, d.fit_gate_baseline_multiple * cd.baseline.rms_kpa)
+        return gate
+
+    def _accept_fit(self, cd: _ChamberDiag, fit: TransientFit) -> None:
+        """A fit that passed the gate: into the chamber's :class:`FitWindow`, whose median
+        (not the single fit) becomes the filter's stroke and flow."""
+        ev = self.cfg.evidence
+        cd.fits.add(FitEntry(fit.stroke_mm, fit.flow_scale, fit.f_kbi_n,
+                             fit.cov[0, 0] + ev.stroke_model_sigma_mm ** 2,
+                             fit.cov[1, 1] + ev.flow_model_sigma ** 2))
+        r = cd.fits.estimate(ev.stroke_model_sigma_mm, ev.flow_model_sigma)
+        cd.est.set_parameters((ek.X_STROKE, ek.X_FLOW), np.array([r.stroke_mm, r.flow_scale]),
+                              np.array([r.stroke_sigma_mm ** 2, r.flow_sigma ** 2]))
 
     def _leak(self, cd: _ChamberDiag):
         ev = self.cfg.evidence
@@ -625,13 +781,14 @@ class Diagnostics:
         if cd.est is not None:
             fit = self._fit(cd, app)
             if fit is not None:
-                ev = self.cfg.evidence
-                r = fit.cov + np.diag([ev.stroke_model_sigma_mm ** 2, ev.flow_model_sigma ** 2])
-                _, reset = cd.est.observe((ek.X_STROKE, ek.X_FLOW),
-                                          np.array([fit.stroke_mm, fit.flow_scale]), r,
-                                          reset_nis=self.cfg.decisions.parameter_jump_nis)
-                cd.n_fits += 1
-                cd.n_resets += reset
+                cd.last_fit_rms_kpa = fit.rms_kpa
+                gate = self.fit_gate_kpa(cd)
+                fit_ok = fit.rms_kpa <= gate
+                if fit_ok:
+                    self._accept_fit(cd, fit)
+                    cd.n_fits += 1
+                else:
+                    cd.n_poor_fits += 1
             leak = self._leak(cd)
             if leak is not None:
                 ev = self.cfg.evidence
@@ -642,6 +799,10 @@ class Diagnostics:
                 cd.n_leak_obs += 1
                 cd.n_resets += reset
         p = cd.est.parameters() if cd.est is not None else None
+        if fit is not None and not fit_ok:
+            gate_text = (f"fit residual {fit.rms_kpa:.1f} kPa RMS, more than the "
+                         f"{gate:.1f} kPa the sensor noise and this brake's model error "
+                         f"explain")
         report = ApplicationReport(
             application=app,
             stroke_mm=p["stroke_mm"] if p else float("nan"),
@@ -654,12 +815,22 @@ class Diagnostics:
             fit_stroke_mm=fit.stroke_mm if fit else None,
             fit_flow_scale=fit.flow_scale if fit else None,
             fit_rms_kpa=fit.rms_kpa if fit else None,
+            fit_pushout_kpa=(fit.f_kbi_n / cd.params.chamber.a_b_m2 * 1e-3
+                             if fit is not None and fit.f_kbi_n is not None else None),
+            fit_accepted=(fit_ok if fit is not None else None),
             leak_observed_psi_min=leak.rate_psi_min if leak else None,
             leak_observed_sigma=leak.sigma_psi_min if leak else None,
             hold_s=leak.hold_s if leak else None)
         self.applications.append(report)
         out.append(report)
-        self._decide_application(cd, report, fit is not None, leak is not None, out)
+        if fit is not None:
+            edge = self.faults.observe_application(
+                app.t_end_ns, "MODEL_DOES_NOT_FIT", cd.id, not fit_ok,
+                gate_text if not fit_ok else f"fit residual {fit.rms_kpa:.1f} kPa RMS")
+            if edge is not None:
+                self._edge(edge, out)
+        self._decide_application(cd, report, fit is not None and fit_ok, leak is not None,
+                                 out)
         cd.fit_buf = None
         cd.hold = cd.best_hold = None
 
@@ -677,7 +848,7 @@ class Diagnostics:
             if edge is not None:
                 self._edge(edge, out)
 
-        if fitted:
+        if fitted and cd.baseline is not None:
             s_sig = max(rep.stroke_sigma_mm, d.stroke_floor_mm)
             limit = rep.stroke_limit_mm
             active = fm.is_active("PUSHROD_OUT_OF_ADJUSTMENT", cd.id)
@@ -689,7 +860,10 @@ class Diagnostics:
             lim = d.restricted_flow_limit
             failing = rep.flow_scale < lim if active else rep.flow_scale + k * f_sig < lim
             observe("RESTRICTED_FLOW", failing,
-                    f"flow scale {rep.flow_scale:.2f} +- {f_sig:.2f}, limit {lim:.2f}")
+                    f"flow {rep.flow_scale:.2f} +- {f_sig:.2f} of the commissioned, "
+                    f"limit {lim:.2f}")
+        elif fitted:
+            self._uncommissioned_evidence(cd, rep, observe)
         if leak_seen:
             l_sig = max(rep.leak_sigma_psi_min, d.leak_floor_psi_min)
             active = fm.is_active("LEAK", cd.id)
@@ -704,6 +878,46 @@ class Diagnostics:
         if a.release_verdict != "n/a":
             observe("SLOW_RELEASE", a.release_verdict == "fail",
                     f"release {a.release_time_s:.3f} s")
+
+    def stroke_range_mm(self, stroke_mm: float) -> tuple[float, float]:
+        """The push-rod strokes [mm] an uncommissioned fit of ``stroke_mm`` allows.
+
+        Uncommissioned, the fit assumes Table I's dead volume V_o1. The response is (nearly)
+        unchanged when V_o1, the stroke volume and the flow area scale together (dP/dt of
+        (4.65) goes with flow area over volume), so a truck whose hose makes V_o1 k times
+        Table I's reads a stroke k times too short and a flow k times too low. Over the
+        plausible k of ``uncommissioned_volume_range`` the stroke is known to that factor.
+        """
+        lo, hi = self.cfg.decisions.uncommissioned_volume_range
+        return stroke_mm * lo, stroke_mm * hi
+
+    def _uncommissioned_evidence(self, cd: _ChamberDiag, rep: ApplicationReport,
+                                 observe) -> None:
+        """Stroke and flow judged on Table I alone: what only differs from the TAMU bench is
+        a baseline difference, reported, not a fault. PUSHROD_OUT_OF_ADJUSTMENT only when
+        every plausible dead volume puts the stroke past the limit; no RESTRICTED_FLOW (a
+        longer hose reads exactly like a restriction)."""
+        d = self.cfg.decisions
+        s_sig = max(rep.stroke_sigma_mm, d.stroke_floor_mm)
+        lo, hi = self.stroke_range_mm(rep.stroke_mm - d.k_sigma * s_sig)
+        limit = rep.stroke_limit_mm
+        active = self.faults.is_active("PUSHROD_OUT_OF_ADJUSTMENT", cd.id)
+        low_now = self.stroke_range_mm(rep.stroke_mm)[0]
+        failing = low_now > limit if active else lo > limit
+        observe("PUSHROD_OUT_OF_ADJUSTMENT", failing,
+                f"stroke {rep.stroke_mm:.1f} mm with Table I's dead volume, at least "
+                f"{lo:.1f} mm with any plausible hose (uncommissioned), limit {limit:.1f} mm")
+        cd.differences.clear()
+        if abs(rep.flow_scale - 1.0) > d.baseline_difference_flow:
+            cd.differences["flow_scale"] = (
+                f"flow {rep.flow_scale:.2f} x Table I's: a different hose or valve, or a "
+                f"restriction (commission the truck to tell them apart)")
+        s_lo, s_hi = self.stroke_range_mm(rep.stroke_mm)
+        if s_hi > limit:
+            cd.differences["stroke_mm"] = (
+                f"stroke {rep.stroke_mm:.1f} mm with Table I's dead volume, "
+                f"{s_lo:.0f}-{s_hi:.0f} mm for the plausible hose volumes: not assessed "
+                f"against the {limit:.1f} mm limit until commissioned")
 
     # ------------------------------------------------------------------- time
     def _nis(self, cd: _ChamberDiag, est: Estimate, out: list) -> None:
@@ -735,7 +949,13 @@ class Diagnostics:
                                                 f"supply {kpa / _PSI_KPA:.1f} psig")
                 if edge is not None:
                     self._edge(edge, out)
+        missing_ns = self.cfg.decisions.missing_after_s * 1e9
         for cd in self._chambers.values():
+            if not cd.heard and self.t0_ns is not None:
+                # never heard from: not a healthy chamber but one we cannot see
+                if t_ns - self.t0_ns >= missing_ns:
+                    self._missing(cd, t_ns, out)
+                continue
             # frames that arrive out of range make the source stale in the pipeline too:
             # that is SENSOR_OUT_OF_RANGE, not a silent sensor
             stale = cd.stale and not cd.oor_pending
@@ -743,6 +963,24 @@ class Diagnostics:
                                             "no chamber pressure frames")
             if edge is not None:
                 self._edge(edge, out)
+
+    def _heard(self, cd: _ChamberDiag, t_ns: int, out: list) -> None:
+        if cd.heard:
+            return
+        cd.heard = True
+        if self.faults.is_active("SENSOR_MISSING", cd.id):
+            edge = self.faults.observe_time(t_ns, "SENSOR_MISSING", cd.id, False)
+            if edge is not None:
+                self._edge(edge, out)
+
+    def _missing(self, cd: _ChamberDiag, t_ns: int, out: list) -> None:
+        sa = cd.config.source_address
+        edge = self.faults.observe_time(
+            t_ns, "SENSOR_MISSING", cd.id, True,
+            f"no frame from source address 0x{sa:02X} since the start "
+            f"({(t_ns - (self.t0_ns or t_ns)) * 1e-9:.1f} s): not assessed")
+        if edge is not None:
+            self._edge(edge, out)
 
     def _edge(self, edge: FaultEdge, out: list) -> None:
         self.edges.append(edge)

@@ -248,6 +248,21 @@ class ChamberEstimator:
         self._project()
         return nis, reset
 
+    def set_parameters(self, components: tuple[int, ...], values: np.ndarray,
+                       variances: np.ndarray) -> None:
+        """Set parameter states ``components`` (indices of :mod:`ekf_kernel`) to ``values``
+        with ``variances`` (units of the state), uncorrelated with the rest: the robust
+        combination of several applications' fits replaces what the filter held."""
+        f = self.ekf
+        x = f.x[:, 0].copy()
+        for k, v, var in zip(components, values, variances, strict=True):
+            x[k] = float(v)
+            f.P[k, :] = 0.0
+            f.P[:, k] = 0.0
+            f.P[k, k] = float(var)
+        f.x = x.reshape(ek.N_X, 1)
+        self._project()
+
     def _project(self) -> None:
         """Keep the random walks in their physical ranges (projection onto the box)."""
         c = self.config

@@ -32,9 +32,11 @@ class TransientFit:
     """Result of one fit.
 
     stroke_mm, flow_scale : estimates of x_bmax [mm] and the flow-area scale [-].
-    cov : 2x2 covariance of (stroke_mm, flow_scale) from the Gauss-Newton normal equations.
-    rms_kpa : RMS of the fitted residual [kPa]; n_samples : samples used; n_model_runs : model
-    integrations spent (the cost).
+    cov : covariance of (stroke_mm, flow_scale[, f_kbi_n]) from the Gauss-Newton normal
+    equations. f_kbi_n : the return-spring preload [N] (4.58) of this application when it was
+    fitted too (the push-out plateau moves from one application to the next with diaphragm
+    friction), else None. rms_kpa : RMS of the fitted residual [kPa]; n_samples : samples
+    used; n_model_runs : model integrations spent (the cost).
     """
 
     stroke_mm: float
@@ -43,6 +45,7 @@ class TransientFit:
     rms_kpa: float
     n_samples: int
     n_model_runs: int
+    f_kbi_n: float | None = None
 
     @property
     def stroke_sigma_mm(self) -> float:
@@ -54,7 +57,12 @@ class TransientFit:
 
 
 class TransientModel:
-    """The thesis model over one sampled input series, with stroke and flow as arguments."""
+    """The thesis model over one sampled input series, with stroke and flow as arguments.
+
+    The chamber's dead volume V_o1 [m^3] (4.55), return-spring preload F_kbi [N] (4.58) and a
+    transport delay [s] between the valve's inputs and the chamber's response can be set per
+    call too (commissioning fits them; the diagnostics hold them at the baseline's values).
+    """
 
     def __init__(self, params: ModelParams, leak_area_m2: float = 0.0,
                  dt_s: float | None = None) -> None:
@@ -69,13 +77,23 @@ class TransientModel:
 
     def chamber_kpa(self, stroke_mm: float, flow_scale: float, t_s: np.ndarray,
                     force_n: np.ndarray, plunger_m: np.ndarray, supply_pa: np.ndarray,
-                    chamber0_pa: float) -> np.ndarray:
+                    chamber0_pa: float, *, v_o1_m3: float | None = None,
+                    f_kbi_n: float | None = None, delay_s: float = 0.0) -> np.ndarray:
         """Chamber pressure [kPa gauge] at ``t_s`` [s] for inputs held between samples
-        (pedal force [N], plunger [m], supply [Pa abs]) from ``chamber0_pa`` [Pa abs]."""
+        (pedal force [N], plunger [m], supply [Pa abs]) from ``chamber0_pa`` [Pa abs].
+
+        ``delay_s``: the response at t is the model's at t - delay (inputs reach the valve
+        and chamber that much later, a long line's transport delay), linearly interpolated
+        between samples and held at the initial state before the first sample.
+        """
         prm = self._prm
         prm[:] = self._base
         prm[kernel.X_BMAX] = stroke_mm * 1e-3
         prm[kernel.FLOW_SCALE] = flow_scale
+        if v_o1_m3 is not None:
+            prm[kernel.V_O1] = v_o1_m3
+        if f_kbi_n is not None:
+            prm[kernel.F_KBI] = f_kbi_n
         kernel.fill_derived(prm)
         state = np.zeros(kernel.N_STATE)
         state[kernel.S_PB] = chamber0_pa
@@ -85,27 +103,13 @@ class TransientModel:
         kernel.simulate_series(state, t_s, force_n, plunger_m, supply_pa, self._dt, prm,
                                np.zeros(kernel.N_DIAG), np.zeros(6), out)
         self.runs += 1
-        return (out[:, kernel.C_PB] - self._p_atm) * 1e-3
+        kpa = (out[:, kernel.C_PB] - self._p_atm) * 1e-3
+        if delay_s > 0.0:
+            kpa = np.interp(t_s - delay_s, t_s, kpa)
+        return kpa
 
 
-def fit_transient(params: ModelParams, t_s: np.ndarray, force_n: np.ndarray,
-                  plunger_m: np.ndarray, supply_pa: np.ndarray, measured_kpa: np.ndarray,
-                  x0: tuple[float, float], stroke_bounds_mm: tuple[float, float] = (15.0, 80.0),
-                  flow_bounds: tuple[float, float] = (0.05, 1.2),
-                  leak_area_m2: float = 0.0, dt_s: float | None = None) -> TransientFit:
-    """Fit (x_bmax [mm], flow scale) to one apply transient.
-
-    Parameters
-    ----------
-    params : the chamber's nominal model parameters (Table I and assumptions).
-    t_s : sample times [s], strictly increasing, from just before the first control movement.
-    force_n, plunger_m, supply_pa : the inputs at those times [N], [m], [Pa abs] (held).
-    measured_kpa : measured chamber pressure at those times [kPa gauge].
-    x0 : starting point (stroke [mm], flow scale), e.g. the filter's current estimate.
-    leak_area_m2 : the current leak estimate as an area [m^2] (held fixed).
-    dt_s : RK4 step [s]; None: the model's (1e-4 s). Measured on snap_100 fits: 5e-4 s gives
-        the same stroke and flow scale as 1e-4 s to 0.001 mm / 1e-4, at a quarter of the cost.
-    """
+def _checked_series(t_s, force_n, plunger_m, supply_pa, measured_kpa):
     t = np.ascontiguousarray(t_s, dtype=np.float64)
     f = np.ascontiguousarray(force_n, dtype=np.float64)
     x = np.ascontiguousarray(plunger_m, dtype=np.float64)
@@ -121,21 +125,173 @@ def fit_transient(params: ModelParams, t_s: np.ndarray, force_n: np.ndarray,
         raise ValueError("a transient fit needs strictly increasing sample times")
     if not all(np.all(np.isfinite(a)) for a in (t, f, x, ps, z)):
         raise ValueError("a transient fit needs finite inputs (no NaN or inf)")
+    return t, f, x, ps, z
+
+
+def _covariance(r, n_params: int) -> np.ndarray:
+    dof = max(len(r.fun) - n_params, 1)
+    s2 = float(np.sum(r.fun ** 2)) / dof
+    return np.linalg.pinv(r.jac.T @ r.jac) * s2
+
+
+def fit_transient(params: ModelParams, t_s: np.ndarray, force_n: np.ndarray,
+                  plunger_m: np.ndarray, supply_pa: np.ndarray, measured_kpa: np.ndarray,
+                  x0: tuple[float, float], stroke_bounds_mm: tuple[float, float] = (15.0, 80.0),
+                  flow_bounds: tuple[float, float] = (0.05, 1.2),
+                  leak_area_m2: float = 0.0, dt_s: float | None = None, *,
+                  preload_bounds_n: tuple[float, float] | None = None,
+                  delay_s: float = 0.0) -> TransientFit:
+    """Fit (x_bmax [mm], flow scale[, F_kbi [N]]) to one apply transient.
+
+    Parameters
+    ----------
+    params : the chamber's model parameters (Table I and assumptions, or the commissioned
+        baseline's dead volume, preload and flow applied to them).
+    t_s : sample times [s], strictly increasing, from just before the first control movement.
+    force_n, plunger_m, supply_pa : the inputs at those times [N], [m], [Pa abs] (held).
+    measured_kpa : measured chamber pressure at those times [kPa gauge].
+    x0 : starting point (stroke [mm], flow scale), e.g. the filter's current estimate.
+    leak_area_m2 : the current leak estimate as an area [m^2] (held fixed).
+    dt_s : RK4 step [s]; None: the model's (1e-4 s). Measured on snap_100 fits: 5e-4 s gives
+        the same stroke and flow scale as 1e-4 s to 0.001 mm / 1e-4, at a quarter of the cost.
+    preload_bounds_n : fit the return-spring preload F_kbi (4.58) of this application too,
+        within these bounds [N], starting from ``params``' value. The push-out plateau
+        P_t = P_atm + F_kbi / A_b moves from application to application with diaphragm
+        friction; held fixed, a plateau 1 kPa off is taken up by the stroke.
+    delay_s : transport delay [s] between the inputs and the chamber (the baseline's).
+    """
+    t, f, x, ps, z = _checked_series(t_s, force_n, plunger_m, supply_pa, measured_kpa)
     model = TransientModel(params, leak_area_m2, dt_s)
     p0 = model._p_atm + max(float(z[0]), 0.0) * 1e3
+    with_preload = preload_bounds_n is not None
 
     def residual(theta: np.ndarray) -> np.ndarray:
-        return model.chamber_kpa(theta[0], theta[1], t, f, x, ps, p0) - z
+        return model.chamber_kpa(theta[0], theta[1], t, f, x, ps, p0,
+                                 f_kbi_n=theta[2] if with_preload else None,
+                                 delay_s=delay_s) - z
 
-    lo = np.array([stroke_bounds_mm[0], flow_bounds[0]])
-    hi = np.array([stroke_bounds_mm[1], flow_bounds[1]])
-    start = np.clip(np.asarray(x0, dtype=np.float64), lo + 1e-6, hi - 1e-6)
-    r = least_squares(residual, x0=start, bounds=(lo, hi), x_scale=np.array([10.0, 0.2]),
-                      diff_step=np.array([1e-3, 1e-3]), xtol=1e-6, ftol=1e-8)
-    jac = r.jac
-    dof = max(len(z) - 2, 1)
-    s2 = float(np.sum(r.fun ** 2)) / dof
-    cov = np.linalg.pinv(jac.T @ jac) * s2
-    return TransientFit(stroke_mm=float(r.x[0]), flow_scale=float(r.x[1]), cov=cov,
+    lo = [stroke_bounds_mm[0], flow_bounds[0]]
+    hi = [stroke_bounds_mm[1], flow_bounds[1]]
+    start = [x0[0], x0[1]]
+    scale = [10.0, 0.2]
+    if with_preload:
+        lo.append(preload_bounds_n[0])
+        hi.append(preload_bounds_n[1])
+        start.append(params.chamber.f_kbi_n)
+        scale.append(0.1 * params.chamber.f_kbi_n)
+    lo_a, hi_a = np.array(lo), np.array(hi)
+    start_a = np.clip(np.asarray(start, dtype=np.float64), lo_a + 1e-6, hi_a - 1e-6)
+    r = least_squares(residual, x0=start_a, bounds=(lo_a, hi_a), x_scale=np.array(scale),
+                      diff_step=np.full(len(start), 1e-3), xtol=1e-6, ftol=1e-8)
+    return TransientFit(stroke_mm=float(r.x[0]), flow_scale=float(r.x[1]),
+                        cov=_covariance(r, len(start)),
                         rms_kpa=float(np.sqrt(np.mean(r.fun ** 2))), n_samples=len(z),
-                        n_model_runs=model.runs)
+                        n_model_runs=model.runs,
+                        f_kbi_n=float(r.x[2]) if with_preload else None)
+
+
+@dataclass(frozen=True)
+class Transient:
+    """One recorded apply transient: inputs and measured chamber pressure from just before
+    the first control movement. Times [s], force [N], plunger [m], supply [Pa abs],
+    chamber [kPa gauge]."""
+
+    t_s: np.ndarray
+    force_n: np.ndarray
+    plunger_m: np.ndarray
+    supply_pa: np.ndarray
+    chamber_kpa: np.ndarray
+
+
+@dataclass(frozen=True)
+class BaselineFit:
+    """The joint fit of the vehicle-specific parameters of one chamber over several
+    applications with a known stroke (commissioning).
+
+    v_o1_m3 : dead volume of hose and chamber before push-out [m^3], (4.55);
+    flow_scale : flow-area scale of valve, line and ports against Table I [-], (4.51)/(4.66);
+    f_kbi_n : return-spring preload [N] (push-out pressure F_kbi / A_b), (4.58);
+    delay_s : transport delay of the line [s];
+    cov : 4x4 Gauss-Newton covariance of (v_o1_m3, flow_scale, f_kbi_n, delay_s);
+    rms_kpa : RMS residual over all samples [kPa]; rms_per_application_kpa : per transient.
+    """
+
+    v_o1_m3: float
+    flow_scale: float
+    f_kbi_n: float
+    delay_s: float
+    cov: np.ndarray
+    rms_kpa: float
+    rms_per_application_kpa: tuple[float, ...]
+    n_samples: int
+    n_model_runs: int
+
+    def sigma(self, k: int) -> float:
+        return float(np.sqrt(max(self.cov[k, k], 0.0)))
+
+
+def fit_baseline(params: ModelParams, transients: list[Transient], stroke_mm: float,
+                 dt_s: float | None = None, *,
+                 v_o1_bounds_m3: tuple[float, float] | None = None,
+                 flow_bounds: tuple[float, float] = (0.05, 5.0),
+                 preload_bounds_n: tuple[float, float] | None = None,
+                 delay_bounds_s: tuple[float, float] = (0.0, 0.06),
+                 fit_delay: bool = True) -> BaselineFit:
+    """Fit V_o1 (4.55), the flow-area scale, F_kbi (4.58) and a transport delay jointly to
+    several apply transients of one chamber whose push-rod stroke ``stroke_mm`` is known.
+
+    Why the stroke must be known: the chamber's response is (nearly) unchanged when V_o1, the
+    stroke volume A_b x_bmax and the flow area are scaled together (dP/dt of (4.65) depends
+    on flow area over volume), so a transient alone tells only their ratios. A stated stroke
+    fixes the scale: the fit then separates the dead volume (the fill before push-out), the
+    flow (the fill rate) and the preload (the push-out plateau's level).
+    Bounds default to 0.2x-6x Table I's V_o1 and 0.3x-2.5x its F_kbi.
+    """
+    if not transients:
+        raise ValueError("a baseline fit needs at least one transient")
+    series = [_checked_series(tr.t_s, tr.force_n, tr.plunger_m, tr.supply_pa, tr.chamber_kpa)
+              for tr in transients]
+    model = TransientModel(params, 0.0, dt_s)
+    v0 = params.chamber.v_o1_m3
+    k0 = params.chamber.f_kbi_n
+    vb = v_o1_bounds_m3 or (0.2 * v0, 6.0 * v0)
+    kb = preload_bounds_n or (0.3 * k0, 2.5 * k0)
+    # scaled unknowns: V_o1 [cm^3], flow [-], F_kbi [N], delay [ms]
+    lo = np.array([vb[0] * 1e6, flow_bounds[0], kb[0], delay_bounds_s[0] * 1e3])
+    hi = np.array([vb[1] * 1e6, flow_bounds[1], kb[1], delay_bounds_s[1] * 1e3])
+    n_par = 4 if fit_delay else 3
+    p0s = [model._p_atm + max(float(s[4][0]), 0.0) * 1e3 for s in series]
+
+    def residual(theta: np.ndarray) -> np.ndarray:
+        delay = theta[3] * 1e-3 if fit_delay else 0.0
+        parts = [model.chamber_kpa(stroke_mm, theta[1], t, f, x, ps, p0,
+                                   v_o1_m3=theta[0] * 1e-6, f_kbi_n=theta[2],
+                                   delay_s=delay) - z
+                 for (t, f, x, ps, z), p0 in zip(series, p0s, strict=True)]
+        return np.concatenate(parts)
+
+    best = None
+    # the delay's residual is flat within a sample and the V_o1/flow valley is long: start
+    # from a few points and keep the best
+    for v_start in (1.0, 2.0):
+        start = np.array([v0 * v_start * 1e6, v_start, k0, 5.0])[:n_par]
+        start = np.clip(start, lo[:n_par] + 1e-6, hi[:n_par] - 1e-6)
+        r = least_squares(residual, x0=start, bounds=(lo[:n_par], hi[:n_par]),
+                          x_scale=np.array([0.2 * v0 * 1e6, 0.2, 0.1 * k0, 5.0])[:n_par],
+                          diff_step=np.array([1e-3, 1e-3, 1e-3, 2e-2])[:n_par],
+                          xtol=1e-7, ftol=1e-9)
+        if best is None or r.cost < best.cost:
+            best = r
+    r = best
+    cov_scaled = _covariance(r, n_par)
+    units = np.array([1e-6, 1.0, 1.0, 1e-3])[:n_par]
+    cov = np.zeros((4, 4))
+    cov[:n_par, :n_par] = cov_scaled * np.outer(units, units)
+    bounds = np.cumsum([0] + [len(s[0]) for s in series])
+    per_app = tuple(float(np.sqrt(np.mean(r.fun[a:b] ** 2)))
+                    for a, b in zip(bounds[:-1], bounds[1:], strict=True))
+    return BaselineFit(v_o1_m3=float(r.x[0]) * 1e-6, flow_scale=float(r.x[1]),
+                       f_kbi_n=float(r.x[2]), delay_s=float(r.x[3]) * 1e-3 if fit_delay
+                       else 0.0, cov=cov, rms_kpa=float(np.sqrt(np.mean(r.fun ** 2))),
+                       rms_per_application_kpa=per_app, n_samples=int(bounds[-1]),
+                       n_model_runs=model.runs)

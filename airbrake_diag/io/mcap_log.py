@@ -36,6 +36,7 @@ Threads: a :class:`McapLog` belongs to one thread (the daemon's writer thread).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
 import struct
@@ -63,6 +64,14 @@ from mcap.records import (
     SummaryOffset,
 )
 
+from airbrake_diag.bounds import (
+    CAN_EFF_MASK,
+    CAN_MAX_DLEN,
+    CAN_SFF_MASK,
+    T_MAX_NS,
+    Rejects,
+    frame_problem,
+)
 from airbrake_diag.errors import LogFormatError
 from airbrake_diag.records import (
     ChamberEstimate,
@@ -73,6 +82,8 @@ from airbrake_diag.records import (
     TreadleSample,
 )
 from airbrake_diag.vehicle import VehicleConfig
+
+_log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
 MESSAGE_ENCODING = "json"
@@ -610,6 +621,13 @@ class McapLog:
                 dbc_text = f"(unreadable: {exc.strerror})"
         self._w.add_metadata("dbc", {"path": str(vehicle.dbc_path), "text": dbc_text})
         self._w.add_metadata("chamber_types", {"text": chamber_types_toml(vehicle)})
+        if getattr(vehicle, "baseline", None) is not None:
+            # the commissioned baseline travels with the log, so that a replay of it judges
+            # the truck as it was judged (airbrake_diag.io.baseline_file)
+            from airbrake_diag.io.baseline_file import baseline_json
+
+            self._w.add_metadata("baseline", {"origin": str(vehicle.baseline.origin),
+                                              "json": baseline_json(vehicle.baseline)})
 
     # -------------------------------------------------------------- construction
     @classmethod
@@ -1231,11 +1249,13 @@ def frame_from_json(data: bytes) -> RawFrame:
 
 
 def _frames_of_chunk(raw: bytes, cid: int) -> tuple | None:
-    """``("frames", frames, error, in_order)``: the frames of channel ``cid`` in the
+    """``("frames", frames, error, in_order, rejected)``: the frames of channel ``cid`` in the
     uncompressed chunk ``raw`` by the compiled reader (:mod:`~airbrake_diag.io.mcap_chunks`),
     each as :func:`frame_from_json` makes it; ``error`` is None or the ``ValueError`` of the
     first message that does not parse (``frames`` are those before it); ``in_order``: their
-    times are known not to decrease. None: read the chunk the Python way."""
+    times are known not to decrease; ``rejected``: ``(kind, why)`` of the frames left out as
+    out of bounds (:func:`airbrake_diag.bounds.frame_problem`: a time outside 1970..2100, more
+    than 8 data bytes, an impossible id). None: read the chunk the Python way."""
     from airbrake_diag.io.mcap_chunks import SCAN_OK, scan_frame_chunk
 
     (code, n, t, a, flags, dlen, dbuf, ok, c0, c1, name, names,
@@ -1243,41 +1263,57 @@ def _frames_of_chunk(raw: bytes, cid: int) -> tuple | None:
     if code != SCAN_OK:
         return None
     if n == 0:
-        return ("frames", [], None, True)
+        return ("frames", [], None, True, [])
+    # out of bounds (rare): the per-row loop below leaves them out
+    bad = (t > T_MAX_NS) | (dlen > CAN_MAX_DLEN) | (a > CAN_EFF_MASK) | (
+        ((flags & 3) == 0) & (a > CAN_SFF_MASK))
     data = dbuf.tobytes()
     ends = np.cumsum(dlen)
     chans = [raw[i:j].decode("ascii") for i, j in names.tolist()]
     ext = (flags & 1).astype(bool).tolist()
     err = (flags & 2).astype(bool).tolist()
     rtr = (flags & 4).astype(bool).tolist()
-    if ok.all() and name.min() >= 0:
+    if ok.all() and name.min() >= 0 and not bad.any():
         return ("frames", [
             RawFrame(ti, ai, data[e - d:e], x, r, m, chans[k])
             for ti, ai, e, d, x, r, m, k in zip(t.tolist(), a.tolist(), ends.tolist(),
                                                 dlen.tolist(), ext, err, rtr, name.tolist(),
-                                                strict=True)], None, bool(in_order))
+                                                strict=True)], None, bool(in_order), [])
     frames: list[RawFrame] = []
+    rejected: list[tuple[str, str]] = []
     ok_l, c0_l, c1_l, name_l = ok.tolist(), c0.tolist(), c1.tolist(), name.tolist()
     t_l, a_l, e_l, d_l = t.tolist(), a.tolist(), ends.tolist(), dlen.tolist()
     for i in range(n):
         if ok_l[i]:
             k = name_l[i]
-            ch = chans[k] if k >= 0 else raw[c0_l[i]:c1_l[i]].decode("ascii")
-            frames.append(RawFrame(t_l[i], a_l[i], data[e_l[i] - d_l[i]:e_l[i]], ext[i], err[i],
-                                   rtr[i], ch))
+            if k >= 0:
+                ch = chans[k]
+            else:
+                ch = raw[c0_l[i]:c1_l[i]].decode("ascii")
+            frame = RawFrame(t_l[i], a_l[i], data[e_l[i] - d_l[i]:e_l[i]], ext[i], err[i],
+                             rtr[i], ch)
         else:
             try:
-                frames.append(frame_from_json(raw[c0_l[i]:c1_l[i]]))
+                frame = frame_from_json(raw[c0_l[i]:c1_l[i]])
             except ValueError as exc:
-                return ("frames", frames, exc, False)
-    return ("frames", frames, None, False)
+                return ("frames", frames, exc, False, rejected)
+        problem = frame_problem(frame)
+        if problem is None:
+            frames.append(frame)
+        else:
+            rejected.append(problem)
+    return ("frames", frames, None, False, rejected)
 
 
-def read_frames(path: str | Path, *, allow_truncated: bool = False) -> Iterator[RawFrame]:
+def read_frames(path: str | Path, *, allow_truncated: bool = False,
+                rejects: Rejects | None = None) -> Iterator[RawFrame]:
     """The raw frames (``/can/frames``) of an airbrake-diag MCAP file in log-time order.
 
     Frames with equal times keep their file order. Memory stays bounded by a chunk as long as
-    chunks do not overlap in time (they do not in the files this module writes).
+    chunks do not overlap in time (they do not in the files this module writes). A frame out
+    of bounds (:func:`airbrake_diag.bounds.frame_problem`: a time outside 1970..2100, more
+    than 8 data bytes such as a 1 MiB "frame", an impossible id) is left out and counted in
+    ``rejects`` (a warning is logged at the end when no ``rejects`` is given).
 
     Raises
     ------
@@ -1295,11 +1331,16 @@ def read_frames(path: str | Path, *, allow_truncated: bool = False) -> Iterator[
         pending_max = -1
         n = 0
         seen_channel = False
+        own_rejects = rejects is None
+        if rejects is None:
+            rejects = Rejects()
         for items in scan:
             batch: list[RawFrame] = []
             for item in items:
                 if item[0] == "frames":
                     batch.extend(item[1])
+                    for kind, why in item[4]:
+                        rejects.add(kind, why, f"{path}: /can/frames")
                     if item[2] is not None:
                         raise LogFormatError(
                             f"{path}: /can/frames message {n + len(batch) + 1}: {item[2]}")
@@ -1307,10 +1348,16 @@ def read_frames(path: str | Path, *, allow_truncated: bool = False) -> Iterator[
                     if item[1] != frames_cid:
                         continue
                     try:
-                        batch.append(frame_from_json(item[5]))
+                        frame = frame_from_json(item[5])
                     except ValueError as exc:
                         raise LogFormatError(
                             f"{path}: /can/frames message {n + len(batch) + 1}: {exc}") from None
+                    problem = frame_problem(frame)
+                    if problem is None:
+                        batch.append(frame)
+                    else:
+                        rejects.add(*problem, where=f"{path}: /can/frames message "
+                                                    f"{n + len(batch) + 1}")
                 elif item[0] == "channel" and item[1].topic == TOPIC_FRAMES:
                     if item[1].message_encoding != MESSAGE_ENCODING:
                         raise LogFormatError(f"{path}: /can/frames is encoded as "
@@ -1335,6 +1382,8 @@ def read_frames(path: str | Path, *, allow_truncated: bool = False) -> Iterator[
                 pending = batch
             pending_max = max(pending_max, batch[-1].t_ns)
         yield from pending
+        if own_rejects and rejects.total:
+            _log.warning("%s: %s", path, rejects.summary())
         if not scan.complete and not allow_truncated:
             raise LogFormatError(_truncated_message(path, scan))
         if not seen_channel:
