@@ -65,6 +65,7 @@ from airbrake_diag.diagnostics.dm1_broadcast import (
     Dm1Broadcaster,
     Dm1Message,
 )
+from airbrake_diag.bounds import CAN_MAX_DLEN, T_MAX_S
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.diagnostics.faults import FaultEdge
 from airbrake_diag.errors import ConfigError
@@ -93,6 +94,18 @@ QUEUE_FULL_UNHEALTHY_S = 2.0
 #: A pipeline thread that has not come round its loop for this long [s] (stuck in a step,
 #: or waiting on a stuck writer) makes the receive path unhealthy.
 PIPELINE_STALL_S = 2.0
+#: A receive thread whose ``recv`` has not returned for this long [s] (a driver that hangs;
+#: ``recv`` is called with a 0.1 s timeout) makes the receive path unhealthy.
+RECV_STALL_S = 3.0
+#: A writer thread that has not come round its loop for this long [s] (stuck in a write to a
+#: hung disk; it comes round at least once a second) makes the receive path unhealthy.
+WRITER_STALL_S = 5.0
+#: After a stop request, a receive thread still stuck in ``recv`` after this long [s] is
+#: abandoned (it is a daemon thread): the rest drains and the log is closed, so a stop takes
+#: at most about this long plus the drain, never the CLI's 60 s.
+RX_ABANDON_S = 2.0
+#: Out-of-bounds frames (:mod:`airbrake_diag.bounds`) are reported at most this often [s].
+REJECT_REPORT_PERIOD_S = 5.0
 #: Frame-queue overflow is warned about at most this often [s].
 OVERFLOW_WARNING_PERIOD_S = 1.0
 #: STATUS= is refreshed this often [s] (and at every change of health).
@@ -121,6 +134,9 @@ DAEMON_EVENT_KINDS = {
     "pipeline_error": "Pipeline.step raised on a frame (counted; the frame is still logged)",
     "diagnostics_error": "the diagnostics stage raised on a record batch (counted)",
     "dm1_send_failed": "sending a DM1 frame failed (counted)",
+    "frame_rejected": "a received frame was out of bounds (time outside 1970..2100 or not a "
+                      "number, more than 8 data bytes, CAN FD): counted, neither processed "
+                      "nor logged",
     "address_claimed": "the J1939 node holds its source address (250 ms unopposed)",
     "address_lost": "a node with a lower NAME claimed our address; we claim another",
     "cannot_claim": "no address left: Cannot Claim sent, DM1 no longer transmitted",
@@ -133,6 +149,7 @@ NOTEWORTHY = {
     "bus_error": "raised", "bus_open_failed": "raised", "reconnect": "cleared",
     "bus_open": "event", "queue_overflow": "raised", "time_jump_back": "event",
     "pipeline_error": "raised", "diagnostics_error": "raised", "dm1_send_failed": "raised",
+    "frame_rejected": "event",
     "address_claimed": "event", "address_lost": "raised", "cannot_claim": "raised",
 }
 
@@ -361,6 +378,7 @@ class DaemonStats:
 
     frames_received: int = 0
     frames_dropped: int = 0
+    frames_rejected: int = 0
     frames_processed: int = 0
     frames_written: int = 0
     records_written: int = 0
@@ -537,6 +555,12 @@ class Daemon:
         self._writer_done = False
         self._full_since_ns: int | None = None
         self._pipeline_beat_ns = time.monotonic_ns()
+        self._rx_beat_ns = time.monotonic_ns()   # the receive thread came round its loop
+        self._rx_in_recv = False                 # ... and is inside bus.recv now
+        self._writer_beat_ns = time.monotonic_ns()
+        self._stop_at_ns: int | None = None      # monotonic time of the stop request
+        self._rx_thread: threading.Thread | None = None
+        self._last_reject_report = -math.inf
         self._clock_ref: tuple[int, int] | None = None  # (frame t_ns, monotonic ns) of last
         self._threads: list[threading.Thread] = []
         self._started = False
@@ -562,6 +586,8 @@ class Daemon:
         for name, target in threads:
             t = threading.Thread(target=target, name=name, daemon=True)
             self._threads.append(t)
+            if target == self._receive_loop:
+                self._rx_thread = t
             t.start()
 
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -571,6 +597,7 @@ class Daemon:
         least every :data:`RECV_TIMEOUT_S`)."""
         if not self._stop_requested:
             self.stop_reason = reason
+            self._stop_at_ns = time.monotonic_ns()
             self._stop_requested = True
 
     @property
@@ -583,14 +610,34 @@ class Daemon:
 
     @property
     def finished(self) -> bool:
-        """True when every thread has ended (the log is closed)."""
-        return self._started and not any(t.is_alive() for t in self._threads)
+        """True when every thread has ended (the log is closed); a receive thread stuck in
+        ``recv`` that was abandoned at the stop (:data:`RX_ABANDON_S`) does not count."""
+        return self._started and not any(
+            t.is_alive() for t in self._threads
+            if not (t is self._rx_thread and self.rx_abandoned))
+
+    @property
+    def rx_abandoned(self) -> bool:
+        """The stop was requested :data:`RX_ABANDON_S` ago and the receive thread has not
+        ended: it is stuck in ``recv`` (a hung driver) and is left behind."""
+        at = self._stop_at_ns
+        return (at is not None and not self._rx_done
+                and time.monotonic_ns() - at >= RX_ABANDON_S * 1e9)
+
+    def _rx_finished(self) -> bool:
+        return self._rx_done or self.rx_abandoned
 
     def join(self, timeout_s: float | None = None) -> bool:
-        """Wait for the threads to end; True if they all did within ``timeout_s``."""
+        """Wait for the threads to end; True if they all did within ``timeout_s`` (a
+        receive thread abandoned in a hung ``recv`` is not waited for)."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         for t in self._threads:
+            if t is self._rx_thread:
+                continue
             t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        rx = self._rx_thread
+        if rx is not None and not self.rx_abandoned:
+            rx.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
         return self.finished
 
     def stop(self, timeout_s: float | None = 30.0) -> bool:
@@ -599,17 +646,38 @@ class Daemon:
         return self.join(timeout_s)
 
     def receive_healthy(self) -> bool:
-        """The receive path works: the bus is open, every thread runs, the pipeline thread
-        comes round its loop (not stuck for :data:`PIPELINE_STALL_S`) and the frame queue has
-        not been full and rejecting frames for :data:`QUEUE_FULL_UNHEALTHY_S`."""
-        if not (self.bus_open and self._threads and all(t.is_alive() for t in self._threads)):
-            return False
+        """The receive path works (:meth:`receive_problem` finds nothing wrong)."""
+        return self.receive_problem() is None
+
+    def receive_problem(self) -> str | None:
+        """What stops the receive path from making progress, None if nothing: the bus is
+        closed; a thread has ended; ``recv`` has not returned for :data:`RECV_STALL_S` (a hung
+        driver); the pipeline thread has not come round its loop for :data:`PIPELINE_STALL_S`
+        (stuck in a step, or waiting on a stuck writer); the writer has not come round for
+        :data:`WRITER_STALL_S` (a hung disk); the frame queue has been full and rejecting
+        frames for :data:`QUEUE_FULL_UNHEALTHY_S`. The watchdog is pinged only while None."""
+        if not self._threads:
+            return "not started"
+        if not self.bus_open:
+            return "bus closed, reconnecting"
+        if not all(t.is_alive() for t in self._threads):
+            return "degraded (a thread has ended)"
         now = time.monotonic_ns()
+        rx_idle_s = (now - self._rx_beat_ns) * 1e-9
+        if rx_idle_s > RECV_STALL_S:
+            where = "recv has not returned" if self._rx_in_recv else "receive thread stuck"
+            return f"receive stalled ({where} for {rx_idle_s:.0f} s: driver hung?)"
         if now - self._pipeline_beat_ns > PIPELINE_STALL_S * 1e9:
-            return False
+            return (f"pipeline stalled (no progress for "
+                    f"{(now - self._pipeline_beat_ns) * 1e-9:.0f} s)")
+        if now - self._writer_beat_ns > WRITER_STALL_S * 1e9:
+            return (f"writer stalled (stuck writing the log for "
+                    f"{(now - self._writer_beat_ns) * 1e-9:.0f} s: disk hung?)")
         full_since = self._full_since_ns
-        return (full_since is None or not self._frames.full()
-                or now - full_since < QUEUE_FULL_UNHEALTHY_S * 1e9)
+        if not (full_since is None or not self._frames.full()
+                or now - full_since < QUEUE_FULL_UNHEALTHY_S * 1e9):
+            return "frame queue full (pipeline behind)"
+        return None
 
     def summary(self) -> dict:
         """Counters, latency and residual RMS per chamber [kPa] (call after :meth:`join`)."""
@@ -689,6 +757,7 @@ class Daemon:
                 attempts = 0
                 opened_ns = time.monotonic_ns()
                 received_before = self.stats.frames_received
+                self._rx_beat_ns = time.monotonic_ns()
                 self.bus_open = True
                 self._bus = bus
                 error: BaseException | None = None
@@ -726,9 +795,14 @@ class Daemon:
         channel = self.bus_config.channel
         monotonic_ns = time.monotonic_ns
         next_link_check = monotonic_ns() + int(LINK_CHECK_PERIOD_S * 1e9)
+        t_max_s = T_MAX_S
         while not self._stop_requested:
+            self._rx_beat_ns = monotonic_ns()
+            self._rx_in_recv = True
             msg = recv(RECV_TIMEOUT_S)
+            self._rx_in_recv = False
             now = monotonic_ns()
+            self._rx_beat_ns = now
             if msg is None:
                 if now >= next_link_check:
                     next_link_check = now + int(LINK_CHECK_PERIOD_S * 1e9)
@@ -736,6 +810,12 @@ class Daemon:
                         raise BusDown(f"{channel} went down")
                 continue
             stats.frames_received += 1
+            ts = msg.timestamp
+            # a NaN, negative or absurd time or an overlong frame is counted and goes nowhere
+            # (not a bus error; never to the pipeline or the log writer)
+            if not (0.0 <= ts <= t_max_s) or msg.is_fd or len(msg.data) > CAN_MAX_DLEN:
+                self._reject(msg)
+                continue
             try:
                 put((now, message_to_frame(msg, channel)))
             except queue.Full:
@@ -744,6 +824,23 @@ class Daemon:
                     self._full_since_ns = now
             else:
                 self._full_since_ns = None
+
+    def _reject(self, msg: Any) -> None:
+        """Count an out-of-bounds frame; report it at most every
+        :data:`REJECT_REPORT_PERIOD_S`."""
+        self.stats.frames_rejected += 1
+        now = time.monotonic()
+        if now - self._last_reject_report >= REJECT_REPORT_PERIOD_S:
+            self._last_reject_report = now
+            if getattr(msg, "is_fd", False):
+                why = f"CAN FD frame ({len(msg.data)} bytes): not supported"
+            elif len(msg.data) > CAN_MAX_DLEN:
+                why = f"{len(msg.data)} data bytes: a CAN frame carries at most {CAN_MAX_DLEN}"
+            else:
+                why = f"timestamp {msg.timestamp!r} s outside 1970..2100"
+            self._emit("frame_rejected", "receive",
+                       f"id 0x{msg.arbitration_id:X}: {why} "
+                       f"({self.stats.frames_rejected} rejected so far)")
 
     # ------------------------------------------------------------ pipeline thread
     def _pipeline_loop(self) -> None:
@@ -766,7 +863,7 @@ class Daemon:
                     items = [frames.get(timeout=TICK_PERIOD_S)]
                 except queue.Empty:
                     items = []
-                    finished = self._rx_done and frames.empty()
+                    finished = self._rx_finished() and frames.empty()
                 else:
                     finished = False
                     for _ in range(MAX_BATCH_FRAMES - 1):
@@ -959,7 +1056,7 @@ class Daemon:
         node = self.node
         bus_seen = None
         pending: Dm1Message | None = None
-        while not (self._stop_requested and self._rx_done):
+        while not (self._stop_requested and self._rx_finished()):
             now = time.monotonic_ns()
             bus = self._bus
             if bus is not None and bus is not bus_seen and not self._stop_requested:
@@ -1078,6 +1175,7 @@ class Daemon:
                 diag_log = DiagLogWriter(log, [c.id for c in self.vehicle.chambers])
             next_flush = time.monotonic() + FLUSH_PERIOD_S
             while True:
+                self._writer_beat_ns = time.monotonic_ns()
                 try:
                     batch = get(timeout=max(0.0, next_flush - time.monotonic()))
                 except queue.Empty:
@@ -1130,16 +1228,7 @@ class Daemon:
     def _status_text(self, healthy: bool) -> str:
         s = self.stats
         cfg = self.bus_config
-        if healthy:
-            state = "receiving"
-        elif not self.bus_open:
-            state = "bus closed, reconnecting"
-        elif time.monotonic_ns() - self._pipeline_beat_ns > PIPELINE_STALL_S * 1e9:
-            state = "pipeline stalled"
-        elif self._full_since_ns is not None and self._frames.full():
-            state = "frame queue full (pipeline behind)"
-        else:
-            state = "degraded (a thread has ended)"
+        state = "receiving" if healthy else (self.receive_problem() or "recovering")
         return (f"{state} on {cfg.interface}:{cfg.channel}: {s.frames_received} frames, "
                 f"{s.frames_dropped} dropped, {s.reconnects} reconnects")
 

@@ -15,6 +15,8 @@ One frame per line::
 * remote frames: ``ID#R`` with an optional DLC digit (``123#R4``); the frame gets DLC zero bytes;
 * CAN FD (``ID##F...``) and CAN XL lines are rejected (counted separately), as is anything else
   that does not parse: counted, the first few reported with their line numbers, skipped;
+* a time outside 1970..2100 (:mod:`airbrake_diag.bounds`: more than 10 digits of seconds, or
+  past the start of 2100) is rejected and counted apart (``time_rejected``): never a frame;
 * an optional trailing ``R``/``T`` token (``candump -x``: received/transmitted) is accepted.
 
 Written files use candump's layout (6-digit fraction, upper-case hex), so ``canplayer`` replays
@@ -34,6 +36,7 @@ from typing import BinaryIO, TextIO
 
 import numpy as np
 
+from airbrake_diag.bounds import T_MAX_NS, T_MAX_S
 from airbrake_diag.errors import LogFormatError
 from airbrake_diag.records import RawFrame
 
@@ -55,23 +58,40 @@ _HEX = frozenset("0123456789abcdefABCDEF")
 
 
 class CandumpLineError(ValueError):
-    """One line is not a candump frame; ``fd`` is true for a CAN FD / XL line."""
+    """One line is not a candump frame; ``fd`` is true for a CAN FD / XL line, ``time`` for a
+    time outside the sane window (:mod:`airbrake_diag.bounds`)."""
 
-    def __init__(self, reason: str, fd: bool = False) -> None:
+    def __init__(self, reason: str, fd: bool = False, time: bool = False) -> None:
         super().__init__(reason)
         self.fd = fd
+        self.time = time
+
+
+#: Digits of the seconds of the latest accepted time (2100-01-01: 4102444800 s).
+_MAX_SECONDS_DIGITS = len(str(T_MAX_S))
 
 
 def parse_timestamp_ns(text: str) -> int:
     """``"(1700000000.000100)"`` -> 1700000000000100000 [ns], exactly."""
     if len(text) < 4 or text[0] != "(" or text[-1] != ")":
-        raise CandumpLineError(f"timestamp {text!r} is not (SECONDS.FRACTION)")
+        raise CandumpLineError(f"timestamp {_clip(text)} is not (SECONDS.FRACTION)")
     sec, dot, frac = text[1:-1].partition(".")
     if not (dot and sec.isdigit() and frac.isdigit() and sec.isascii() and frac.isascii()):
-        raise CandumpLineError(f"timestamp {text!r} is not (SECONDS.FRACTION)")
+        raise CandumpLineError(f"timestamp {_clip(text)} is not (SECONDS.FRACTION)")
     if len(frac) > 9:
-        raise CandumpLineError(f"timestamp {text!r} has more than 9 decimals")
-    return int(sec) * 1_000_000_000 + int(frac) * 10 ** (9 - len(frac))
+        raise CandumpLineError(f"timestamp {_clip(text)} has more than 9 decimals")
+    digits = sec.lstrip("0")
+    if len(digits) > _MAX_SECONDS_DIGITS:  # before int(): thousands of digits would raise
+        raise CandumpLineError(f"timestamp of {len(digits)} digits of seconds is after the "
+                               f"year 2100", time=True)
+    t_ns = int(sec) * 1_000_000_000 + int(frac) * 10 ** (9 - len(frac))
+    if t_ns > T_MAX_NS:
+        raise CandumpLineError(f"timestamp {_clip(text)} is after the year 2100", time=True)
+    return t_ns
+
+
+def _clip(text: str, n: int = 40) -> str:
+    return repr(text) if len(text) <= n else f"{text[:n]!r}... ({len(text)} characters)"
 
 
 def parse_frame(text: str, t_ns: int = 0, channel: str = "") -> RawFrame:
@@ -169,6 +189,7 @@ class CandumpStats:
     frames : frames yielded.
     malformed : lines skipped because they do not parse (CAN FD lines not included).
     fd_rejected : CAN FD / XL lines skipped.
+    time_rejected : lines skipped because their time is outside 1970..2100.
     problems : (line number, reason) of the first :data:`MAX_REPORTED_PROBLEMS` skipped lines.
     """
 
@@ -176,11 +197,12 @@ class CandumpStats:
     frames: int = 0
     malformed: int = 0
     fd_rejected: int = 0
+    time_rejected: int = 0
     problems: list[tuple[int, str]] = field(default_factory=list)
 
     @property
     def skipped(self) -> int:
-        return self.malformed + self.fd_rejected
+        return self.malformed + self.fd_rejected + self.time_rejected
 
     def summary(self) -> str:
         """One line: counts and the first problem."""
@@ -188,6 +210,8 @@ class CandumpStats:
         if self.skipped:
             text += (f"; skipped {self.malformed} malformed and {self.fd_rejected} CAN FD "
                      f"line(s)")
+            if self.time_rejected:
+                text += f" and {self.time_rejected} with a time outside 1970..2100"
             if self.problems:
                 line, reason = self.problems[0]
                 text += f" (first: line {line}: {reason})"
@@ -244,6 +268,8 @@ class CandumpReader:
         except CandumpLineError as exc:
             if exc.fd:
                 stats.fd_rejected += 1
+            elif exc.time:
+                stats.time_rejected += 1
             else:
                 stats.malformed += 1
             if len(stats.problems) < self.max_reported:

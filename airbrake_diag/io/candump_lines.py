@@ -6,7 +6,8 @@ is parsed here, exactly as :func:`~airbrake_diag.io.candump.parse_line` parses i
 
     (SECONDS.FRACTION) IFACE ID#DATA
 
-with 1..10 digits of seconds, 1..9 of fraction, blanks (spaces) between the fields, an 11-bit
+with 1..10 digits of seconds (at most :data:`T_MAX_S`: later times are the Python parser's to
+reject), 1..9 of fraction, blanks (spaces) between the fields, an 11-bit
 (3 hex digits, <= 7FF) or a 29-bit identifier (8 hex digits, no flag bits) and 0..8 data
 bytes as hex pairs. Every other line (error or remote frames, dotted data, raw DLCs, candump
 -x suffixes, tabs, anything malformed) is flagged for the Python parser, so both give the same
@@ -19,6 +20,9 @@ import numba
 import numpy as np
 
 _jit = numba.njit(cache=True, nogil=True)
+
+#: The latest accepted time [s] (:data:`airbrake_diag.bounds.T_MAX_S`, 2100-01-01).
+T_MAX_S = 4_102_444_800
 
 #: Line kinds of :func:`parse_block`.
 LINE_FRAME, LINE_BLANK, LINE_PYTHON = 0, 1, 2
@@ -52,6 +56,8 @@ def _parse_line(buf, at, end, out_t, out_id, out_ext, dbuf, dpos, out_dlen, out_
         k += 1
     if k == s0 or k - s0 > 10 or k >= end or buf[k] != 46:  # .
         return -1
+    if sec > np.uint64(T_MAX_S):
+        return -1  # out of the time window: the Python parser rejects and counts it
     k += 1
     frac = np.uint64(0)
     f0 = k

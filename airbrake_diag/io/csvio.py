@@ -44,6 +44,10 @@ EXTRA_OUTPUT_COLUMNS = ("chamber_phase", "supply_kPa", "mass_flow_g_s", "seconda
 MEASURED_COLUMNS = ("time_s", "chamber_kPa")
 
 _MM_M = 1e-3
+#: Longest time span of an input file [s]: 24 h is 8.6e8 RK4 steps at dt = 1e-4 s (about an
+#: hour of computing); a span beyond it is a wrong time column (ms for s, epoch times), not a
+#: run anyone waits for.
+MAX_INPUT_SPAN_S = 24 * 3600.0
 _PHASE_LABELS = {int(p): p.label for p in ValvePhase}
 
 
@@ -166,6 +170,13 @@ def _number(path: Path, row: int, column: str, text: str) -> float:
 def _check_inputs(path: Path, rows: np.ndarray, t: np.ndarray, force: np.ndarray,
                   plunger_mm: np.ndarray, supply_kpa: np.ndarray) -> None:
     """Physical sanity of the parsed columns; names the first offending row."""
+    if t.size and t[-1] - t[0] > MAX_INPUT_SPAN_S:
+        k = int(np.flatnonzero(t - t[0] > MAX_INPUT_SPAN_S)[0])
+        raise InputDataError(
+            f"{path}: row {rows[k]}, column time_s: {t[k]:g} s is {t[k] - t[0]:.4g} s after "
+            f"the first row ({t[0]:g} s); the model runs at most {MAX_INPUT_SPAN_S:g} s "
+            f"({MAX_INPUT_SPAN_S / 3600:g} h) per file (RK4 at 1e-4 s): split the file or "
+            f"fix the time column")
     dt = np.diff(t)
     bad = np.flatnonzero(dt <= 0.0)
     if bad.size:
