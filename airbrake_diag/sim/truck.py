@@ -79,6 +79,8 @@ ORIFICE_TO_VALVE_AREA = 6.0
 SERIES_COMPENSATION = 1.01
 #: Pressure ratio within which a port's flow is taken linear in the difference.
 LINEAR_BAND = 2e-3
+#: The frame schedule of :func:`simulate_truck_frames` unless one is given.
+DEFAULT_SCHEDULE = FrameSchedule()
 #: Per-application breakaway forces drawn per run (cycled if a run holds more applications).
 N_FRICTION_DRAWS = 256
 
@@ -678,7 +680,7 @@ class TruckPlant:
 def simulate_truck_frames(vehicle: VehicleConfig, inputs: InputSeries,
                           truck: TruckSpec | dict[str, TruckSpec] | None = None,
                           sensor: SensorSpec | None = None, seed: int = 0,
-                          schedule: FrameSchedule = FrameSchedule(),
+                          schedule: FrameSchedule = DEFAULT_SCHEDULE,
                           codec: FrameCodec | None = None) -> SimulatedBus:
     """Run truck plants on ``inputs`` and encode treadle, supply and chamber frames.
 
