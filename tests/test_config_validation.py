@@ -303,6 +303,26 @@ def test_bad_toml_and_missing_file_are_one_line(tmp_path):
         load_vehicle(tmp_path / "latin1.toml")
 
 
+def test_missing_model_or_dbc_names_the_key(tmp_path):
+    path = bench_with(tmp_path, 'dbc = "airbrake.dbc"', 'dbc = "nets/airbrake.dbc"')
+    assert the_problem(path) == (f"{path}: vehicle.dbc: no such file: "
+                                 f"{tmp_path / 'nets' / 'airbrake.dbc'} (relative to the config)")
+    path = bench_with(tmp_path, 'model_config = "table1.toml"', 'model_config = "."')
+    assert "vehicle.model_config: not a regular file" in the_problem(path)
+
+
+def test_file_names_in_messages_are_escaped(tmp_path):
+    """A config (or its file name) must not put terminal escapes into an error message."""
+    path = bench_with(tmp_path, 'dbc = "airbrake.dbc"', 'dbc = "\\u001b[31mred.dbc"')
+    message = problems_of(path)[0]
+    assert "\x1b" not in message and "\\x1b[31mred.dbc" in message
+    evil = tmp_path / "v\x1b]0;x\x07.toml"
+    evil.write_text(BENCH.replace("nominal_rate_hz = 1000.0", "nominal_rate_hz = inf"))
+    with pytest.raises(ConfigProblems) as info:
+        load_vehicle(evil)
+    assert "\x1b" not in str(info.value) and "v\\x1b]0;x\\x07.toml: timing" in str(info.value)
+
+
 # --------------------------------------------------------------------------- chamber types
 def test_chamber_types_limits_and_table_v():
     """49 CFR 393.47(e) limits and FMVSS 121 Table V, per type, read back in inches."""
@@ -509,6 +529,15 @@ def test_check_config_prints_the_bench(capsys):
         "front_left"))
     assert row == ["front_left", "axle", "1", "left", "tractor", "20", "standard", "0.01290",
                    "44.45", "0x21", "primary", "treadle"]
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in config_dir().glob("vehicle_*.toml")))
+def test_every_shipped_vehicle_passes_check_config(name, capsys):
+    assert main(["check-config", str(config_dir() / name), "--json"]) == 0, \
+        capsys.readouterr().err
+    data = json.loads(capsys.readouterr().out)
+    positions = [c["position"] for c in data["chambers"]]
+    assert len(set(positions)) == len(positions) and data["chambers"]
 
 
 def test_check_config_json_of_a_tractor_trailer(tmp_path, capsys):
