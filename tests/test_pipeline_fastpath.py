@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 from adversarial import adversarial_sequence, drive
+from test_packed_contract import twin_buses
 
 from airbrake_diag.canbus.codec import FrameCodec
 from airbrake_diag.pipeline import Pipeline
@@ -117,3 +118,17 @@ def test_fast_layout_decodes_as_decode(vehicle):
                 assert got == ([want.pressure_kpa], want.counter)
                 assert want.chamber_id == layout.chamber_id
     assert codec.fast_layout(ids[0] & ~0xFF | 0x55) is None  # an unconfigured source
+
+
+def test_step_equals_reference_on_packed_frames():
+    """Packed frames take the reference path inside step() (no shortcut); with bench frames,
+    foreign modules and every adversarial mutation mixed in, step() still gives the
+    reference's records, and a bench vehicle gives them for packed frames it does not know."""
+    bench, bench_frames, packed, packed_frames = twin_buses(6)
+    _same(packed, packed_frames)
+    _same(packed, adversarial_sequence(packed, packed_frames, seed=8))
+    mixed = sorted(packed_frames + bench_frames[::7], key=lambda f: f.t_ns)
+    _same(packed, mixed)
+    _same(bench, adversarial_sequence(bench, mixed, seed=9))
+    codec = FrameCodec(packed)
+    assert all(codec.fast_layout(f.arbitration_id) is None for f in packed_frames)
