@@ -10,6 +10,16 @@ The shell around :mod:`airbrake_diag.stream.messages`. One object, two sides::
                      client; a client whose queue stays full for ``stall_timeout_s`` is
                      disconnected (close code 1013)
 
+Bounded memory per client (issue 11): a client's queue holds at most ``client_queue`` messages
+and ``client_queue_bytes`` bytes of them (past either bound the fan-out skips it, counted);
+the answer to a ``subscribe`` (a fresh ``hello``) is a marker in the queue, rendered when it
+is sent, and at most one is pending: a client that floods ``subscribe`` replaces its pending
+hello instead of queueing one per message. A client that sends more than
+``client_message_burst`` messages at once, or more than ``client_messages_per_s`` a second
+after that, is disconnected with close code 1008 ("too many messages", counted as
+``refused_flood``). Incoming messages are bounded by websockets (``max_queue`` of 4, each at
+most ``max_client_message_bytes``).
+
 :meth:`StreamHub.publish` never blocks and never waits on a client: it is a type check, for
 samples a decimation check, a ``deque.append`` and, when the stream thread is not already
 awake, one ``call_soon_threadsafe``. A stalled client costs the publisher nothing: its TCP
@@ -87,6 +97,13 @@ MIN_TOKEN_CHARS = 16
 DEFAULT_CLIENT_QUEUE = 256
 #: Items the pipeline may be ahead of the stream thread before publish() drops (counted).
 DEFAULT_INGRESS_CAPACITY = 8192
+#: Bytes of messages queued per client before the fan-out skips it (a hello with many active
+#: faults, an application report: a few KiB each).
+DEFAULT_CLIENT_QUEUE_BYTES = 1 << 20
+#: Client messages (``subscribe``) accepted at once, and per second after that; more closes
+#: the connection with 1008 (a legitimate client subscribes once or twice).
+DEFAULT_CLIENT_MESSAGE_BURST = 20
+DEFAULT_CLIENT_MESSAGES_PER_S = 5.0
 #: A client whose queue has been full this long [s] is disconnected.
 DEFAULT_STALL_TIMEOUT_S = 5.0
 DEFAULT_MAX_CLIENTS = 32
@@ -96,18 +113,27 @@ WARNING_PERIOD_S = 5.0
 PUMP_BATCH = 32
 
 _FAULT, _APPLICATION, _SAMPLE = "fault", "application", "sample"
+#: The queue marker of a pending hello (rendered when sent, so it says the latest kinds).
+_HELLO = object()
 
 
 class _Client:
     """One connection: its bounded queue, subscription and counters (stream thread only)."""
 
-    __slots__ = ("ws", "queue", "capacity", "kinds", "ready", "sent", "dropped",
-                 "pending_dropped", "full_since", "closing", "peer")
+    __slots__ = ("ws", "queue", "capacity", "capacity_bytes", "queued_bytes", "hello_pending",
+                 "kinds", "ready", "sent", "dropped", "pending_dropped", "full_since",
+                 "closing", "peer", "tokens", "tokens_at")
 
-    def __init__(self, ws: ServerConnection, capacity: int) -> None:
+    def __init__(self, ws: ServerConnection, capacity: int, capacity_bytes: int,
+                 burst: int) -> None:
         self.ws = ws
-        self.queue: deque[str] = deque()
+        self.queue: deque = deque()   # message texts, and at most one _HELLO marker
         self.capacity = capacity
+        self.capacity_bytes = capacity_bytes
+        self.queued_bytes = 0         # of the texts in the queue
+        self.hello_pending = False
+        self.tokens = float(burst)    # client messages it may still send (token bucket)
+        self.tokens_at = time.monotonic()
         self.kinds: frozenset[str] = frozenset(KINDS)
         self.ready = asyncio.Event()
         self.sent = 0
@@ -138,6 +164,9 @@ class StreamHub:
     chambers : the vehicle's chamber ids, told to clients in ``hello``.
     sample_rate_hz : decimated samples per chamber per second of frame time [Hz].
     client_queue : messages queued per client before it is skipped.
+    client_queue_bytes : bytes of messages queued per client before it is skipped.
+    client_message_burst, client_messages_per_s : client messages accepted at once and per
+        second after that; more closes the connection with 1008 (a flood).
     ingress_capacity : records publish() may queue ahead of the stream thread.
     max_clients : connections at once; more are refused with HTTP 503.
     max_client_message_bytes : longest client message [bytes]; longer closes with 1009.
@@ -156,6 +185,9 @@ class StreamHub:
                  token: str | None = None, chambers: Sequence[str] = (),
                  sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ,
                  client_queue: int = DEFAULT_CLIENT_QUEUE,
+                 client_queue_bytes: int = DEFAULT_CLIENT_QUEUE_BYTES,
+                 client_message_burst: int = DEFAULT_CLIENT_MESSAGE_BURST,
+                 client_messages_per_s: float = DEFAULT_CLIENT_MESSAGES_PER_S,
                  ingress_capacity: int = DEFAULT_INGRESS_CAPACITY,
                  max_clients: int = DEFAULT_MAX_CLIENTS,
                  max_client_message_bytes: int = MAX_CLIENT_MESSAGE_BYTES,
@@ -173,10 +205,16 @@ class StreamHub:
         if not (isinstance(port, int) and 0 <= port <= 65535):
             raise ConfigError(f"stream port must be 0..65535, got {port!r}")
         for name, value in (("client_queue", client_queue), ("ingress_capacity", ingress_capacity),
+                            ("client_queue_bytes", client_queue_bytes),
+                            ("client_message_burst", client_message_burst),
                             ("max_clients", max_clients),
                             ("max_client_message_bytes", max_client_message_bytes)):
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"stream {name} must be an integer >= 1, got {value!r}")
+        if not (isinstance(client_messages_per_s, int | float)
+                and math.isfinite(client_messages_per_s) and client_messages_per_s > 0):
+            raise ConfigError(f"stream client_messages_per_s must be > 0, got "
+                              f"{client_messages_per_s!r}")
         if not (math.isfinite(stall_timeout_s) and stall_timeout_s > 0):
             raise ConfigError(f"stream stall_timeout_s must be > 0, got {stall_timeout_s!r}")
         try:
@@ -196,6 +234,9 @@ class StreamHub:
                 vehicle, self.chambers, timing=timing or TimingCriteria())).encode("utf-8")
         self.sample_rate_hz = float(sample_rate_hz)
         self.client_queue = client_queue
+        self.client_queue_bytes = client_queue_bytes
+        self.client_message_burst = client_message_burst
+        self.client_messages_per_s = float(client_messages_per_s)
         self.max_clients = max_clients
         self.max_client_message_bytes = max_client_message_bytes
         self.stall_timeout_s = float(stall_timeout_s)
@@ -222,6 +263,7 @@ class StreamHub:
             "connections": 0, "sent": 0, "client_drops": 0, "clients_dropped_slow": 0,
             "refused_unauthorized": 0, "refused_forbidden": 0, "refused_not_found": 0,
             "refused_busy": 0, "refused_malformed": 0, "refused_oversized": 0,
+            "refused_flood": 0, "hellos_coalesced": 0,
             "encode_errors": 0, "pages_served": 0,
         }
         self._last_warning: dict[str, float] = {}
@@ -341,7 +383,8 @@ class StreamHub:
         clients = list(self._clients)
         out["clients"] = len(clients)
         out["per_client"] = [{"peer": c.peer, "sent": c.sent, "dropped": c.dropped,
-                              "queued": len(c.queue), "kinds": sorted(c.kinds)}
+                              "queued": len(c.queue), "queued_bytes": c.queued_bytes,
+                              "kinds": sorted(c.kinds)}
                              for c in clients]
         return out
 
@@ -444,7 +487,8 @@ class StreamHub:
             self._offer(client, text, now)
 
     def _offer(self, client: _Client, text: str, now: float) -> None:
-        if len(client.queue) >= client.capacity:
+        if (len(client.queue) >= client.capacity
+                or client.queued_bytes + len(text) > client.capacity_bytes):
             client.dropped += 1
             client.pending_dropped += 1
             self._counters["client_drops"] += 1
@@ -454,7 +498,30 @@ class StreamHub:
                 self._drop_slow(client)
             return
         client.queue.append(text)
+        client.queued_bytes += len(text)
         client.ready.set()
+
+    def _queue_hello(self, client: _Client) -> None:
+        """Queue the answer to a subscribe: a hello, after what was queued before it. At most
+        one is pending: a newer subscribe moves it to the end (and it says the newest kinds
+        when it is sent), so a flood of subscribes cannot grow the queue."""
+        if client.hello_pending:
+            client.queue.remove(_HELLO)
+            self._counters["hellos_coalesced"] += 1
+        client.queue.append(_HELLO)
+        client.hello_pending = True
+        client.ready.set()
+
+    def _flooding(self, client: _Client) -> bool:
+        """Take a token for one client message; True if the client has none left."""
+        now = time.monotonic()
+        client.tokens = min(float(self.client_message_burst),
+                            client.tokens + (now - client.tokens_at) * self.client_messages_per_s)
+        client.tokens_at = now
+        if client.tokens < 1.0:
+            return True
+        client.tokens -= 1.0
+        return False
 
     def _drop_slow(self, client: _Client) -> None:
         client.closing = True
@@ -479,7 +546,13 @@ class StreamHub:
                     client.ready.clear()
                     await client.ready.wait()
                     continue
-                await ws.send(queue.popleft())
+                item = queue.popleft()
+                if item is _HELLO:
+                    client.hello_pending = False
+                    item = self._hello(client)
+                else:
+                    client.queued_bytes -= len(item)
+                await ws.send(item)
                 client.sent += 1
                 self._counters["sent"] += 1
                 client.full_since = None  # it makes progress
@@ -494,15 +567,24 @@ class StreamHub:
                                     client.kinds, list(self._active.values())))
 
     async def _handle(self, ws: ServerConnection) -> None:
-        client = _Client(ws, self.client_queue)
+        client = _Client(ws, self.client_queue, self.client_queue_bytes,
+                         self.client_message_burst)
         self._counters["connections"] += 1
         self._clients.add(client)
         self._n_clients = len(self._clients)
-        client.queue.append(self._hello(client))
-        client.ready.set()
+        self._queue_hello(client)
         sender = asyncio.get_running_loop().create_task(self._send_loop(client))
         try:
             async for message in ws:
+                if self._flooding(client):
+                    self._counters["refused_flood"] += 1
+                    self._warn("flood", f"alert stream: disconnected {client.peer}: more than "
+                                        f"{self.client_message_burst} messages at once or "
+                                        f"{self.client_messages_per_s:g}/s; "
+                                        f"{self._counters['refused_flood']} so far")
+                    self._forget(client)
+                    await ws.close(CloseCode.POLICY_VIOLATION, "too many messages")
+                    break
                 try:
                     client.kinds = parse_client_message(message)
                 except ClientMessageError as exc:
@@ -515,8 +597,7 @@ class StreamHub:
                     break
                 # the answer to a subscribe: a fresh hello, after what was queued before it
                 # (from this hello on, the client gets exactly its new kinds)
-                client.queue.append(self._hello(client))
-                client.ready.set()
+                self._queue_hello(client)
         except ConnectionClosed as exc:
             if exc.sent is not None and exc.sent.code == CloseCode.MESSAGE_TOO_BIG:
                 self._counters["refused_oversized"] += 1
