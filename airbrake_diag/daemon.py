@@ -46,6 +46,7 @@ CLI exits non-zero, so that systemd restarts it into a new file.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import queue
 import sys
@@ -55,9 +56,12 @@ from array import array
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
+from airbrake_diag import __version__
+from airbrake_diag.bounds import CAN_MAX_DLEN, T_MAX_S
 from airbrake_diag.canbus.dm1 import dm1_frames
 from airbrake_diag.canbus.j1939_node import J1939Node, is_node_frame, load_node_config
 from airbrake_diag.diagnostics.dm1_broadcast import (
@@ -65,7 +69,6 @@ from airbrake_diag.diagnostics.dm1_broadcast import (
     Dm1Broadcaster,
     Dm1Message,
 )
-from airbrake_diag.bounds import CAN_MAX_DLEN, T_MAX_S
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.diagnostics.faults import FaultEdge
 from airbrake_diag.errors import ConfigError
@@ -140,6 +143,9 @@ DAEMON_EVENT_KINDS = {
     "address_claimed": "the J1939 node holds its source address (250 ms unopposed)",
     "address_lost": "a node with a lower NAME claimed our address; we claim another",
     "cannot_claim": "no address left: Cannot Claim sent, DM1 no longer transmitted",
+    "commissioned": "run --commission: the baseline was learnt and saved; diagnosing against it",
+    "commissioning_refused": "run --commission: the applications cannot commission a baseline "
+                             "(faults, a poor fit); still uncommissioned",
 }
 
 #: Events printed to stderr, with whether they raise or clear a condition.
@@ -151,6 +157,7 @@ NOTEWORTHY = {
     "pipeline_error": "raised", "diagnostics_error": "raised", "dm1_send_failed": "raised",
     "frame_rejected": "event",
     "address_claimed": "event", "address_lost": "raised", "cannot_claim": "raised",
+    "commissioned": "event", "commissioning_refused": "raised",
 }
 
 #: Address Claimed / Request frames the pipeline may queue for the J1939 node.
@@ -499,7 +506,9 @@ class Daemon:
                  queue_frames: int | None = None,
                  diagnostics: Diagnostics | bool = True,
                  dm1_broadcast: bool | None = None,
-                 stream: Any = None) -> None:
+                 stream: Any = None,
+                 commissioner: Any = None,
+                 on_baseline: Callable[[Any], None] | None = None) -> None:
         self.vehicle = vehicle
         self.bus_config = vehicle.bus
         if self.bus_config.interface in REFUSED_INTERFACES:
@@ -513,6 +522,13 @@ class Daemon:
                                   f"interface; use one of "
                                   f"{', '.join(sorted(can.VALID_INTERFACES))}")
         self.pipeline = Pipeline(vehicle)
+        #: ``run --commission``: an OnlineCommissioner that learns the baseline from the
+        #: first full applications (the diagnostics run uncommissioned and keep the
+        #: transients until then); ``on_baseline(baseline)`` persists it (the shell's).
+        self.commissioner = commissioner
+        self._on_baseline = on_baseline
+        if commissioner is not None and diagnostics is True:
+            diagnostics = Diagnostics(vehicle, baseline=None, capture_transients=True)
         self.diagnostics = (Diagnostics(vehicle) if diagnostics is True
                             else diagnostics or None)
         send_dm1 = (vehicle.diagnostics.dm1_broadcast if dm1_broadcast is None
@@ -987,6 +1003,32 @@ class Daemon:
     def _diagnose(self, records: list, batch: list) -> None:
         """The diagnostics stage on one record list; its records join the batch."""
         self._run_diagnostics(self.diagnostics.consume, records, batch)
+        if self.commissioner is not None and not self.commissioner.done:
+            self._commission_step()
+
+    def _commission_step(self) -> None:
+        """``run --commission``: once every chamber has its applications, fit the baseline,
+        hand it to the shell to persist and diagnose against it from now on."""
+        from airbrake_diag.errors import AirbrakeDiagError
+
+        try:
+            baseline = self.commissioner.poll(
+                self.diagnostics, created_at=datetime.now(UTC).isoformat(timespec="seconds"),
+                software_version=__version__)
+        except AirbrakeDiagError as exc:
+            self._emit("commissioning_refused", "commissioning", str(exc))
+            return
+        if baseline is None:
+            return
+        detail = "baseline learnt"
+        if self._on_baseline is not None:
+            try:
+                detail = f"baseline saved to {self._on_baseline(baseline)}"
+            except Exception as exc:  # noqa: BLE001 - a full state disk must not stop us
+                detail = f"baseline learnt but not saved: {_describe(exc)}"
+        self.vehicle = dataclasses.replace(self.vehicle, baseline=baseline)
+        self.diagnostics = Diagnostics(self.vehicle, baseline=baseline)
+        self._emit("commissioned", "commissioning", detail)
 
     def _diagnose_tick(self, t_ns: int, batch: list) -> None:
         """Time-evidence faults on a quiet bus."""

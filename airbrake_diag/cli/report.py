@@ -32,6 +32,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", metavar="VEHICLE.toml",
                         help="vehicle config (default: the one stored in the MCAP log; a "
                              "candump log needs it or gets the bench default)")
+    parser.add_argument("--baseline", metavar="BASELINE.json",
+                        help="judge the log against this commissioned baseline (or "
+                             "'table1'): the log is diagnosed again with it")
     parser.set_defaults(func=run)
 
 
@@ -51,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         from airbrake_diag.vehicle import load_vehicle
 
         vehicle = load_vehicle(args.config)
-    report = load_report(args.input, vehicle)
+    report = load_report(args.input, vehicle, baseline=args.baseline)
     text = render_html(report)
     # written next to the target and renamed: a reader never sees half a report, a failure
     # leaves nothing behind, a target that is not a regular file is never replaced

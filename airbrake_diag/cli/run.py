@@ -66,8 +66,76 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-diagnostics", action="store_true",
                         help="decode, lockstep model and log only (no EKF, applications, "
                              "faults or DM1)")
+    comm = parser.add_argument_group("baseline and commissioning")
+    comm.add_argument("--baseline", metavar="BASELINE.json",
+                      help="diagnose against this commissioned baseline (or 'table1'); "
+                           "default: the vehicle config's, else the one --state-dir holds, "
+                           "else uncommissioned")
+    comm.add_argument("--commission", nargs="?", const=3, type=int, metavar="N",
+                      help="learn the baseline from the first N (default 3) full "
+                           "applications of every chamber (after a brake job), save it in "
+                           "--state-dir and diagnose against it from then on")
+    comm.add_argument("--stroke", metavar="[CHAMBER=]MM", action="append", default=[],
+                      help="with --commission: the measured push-rod stroke (as "
+                           "`commission --stroke`); default Table I's nominal")
+    comm.add_argument("--state-dir", metavar="DIR",
+                      help="where the daemon keeps its commissioned baseline (default: "
+                           "$STATE_DIRECTORY, which systemd's StateDirectory= sets, else "
+                           "./airbrake-state)")
     add_serve_arguments(parser)
     parser.set_defaults(func=run)
+
+
+#: The baseline file the daemon keeps in its state directory.
+STATE_BASELINE = "baseline.json"
+
+
+def state_dir(args: argparse.Namespace) -> Path:
+    """--state-dir, else systemd's $STATE_DIRECTORY (the first of a colon list), else
+    ./airbrake-state."""
+    import os
+
+    if args.state_dir:
+        return Path(args.state_dir)
+    env = os.environ.get("STATE_DIRECTORY")
+    return Path(env.split(":")[0]) if env else Path("airbrake-state")
+
+
+def choose_baseline(args: argparse.Namespace, vehicle):
+    """The vehicle with the baseline to diagnose with, and how it was chosen (one line)."""
+    from airbrake_diag.io.baseline_file import baseline_for_vehicle
+
+    if args.commission is not None:
+        if args.baseline is not None:
+            raise AirbrakeDiagError("--commission learns a new baseline: drop --baseline")
+        return dataclasses.replace(vehicle, baseline=None, baseline_path=None), \
+            f"commissioning: learning the baseline from the first {args.commission} full " \
+            f"applications of every chamber"
+    ref = args.baseline
+    if ref is None and vehicle.baseline_path is None:
+        stored = state_dir(args) / STATE_BASELINE
+        if stored.is_file():
+            ref = str(stored)
+    if ref is not None:
+        vehicle = dataclasses.replace(vehicle, baseline=baseline_for_vehicle(vehicle, ref))
+    b = vehicle.baseline
+    if b is not None:
+        return vehicle, f"baseline: {b.origin} (made {b.created_at})"
+    if vehicle.baseline_path is not None:
+        return vehicle, f"baseline: {vehicle.baseline_path}"
+    return vehicle, "baseline: none (uncommissioned: judged on Table I)"
+
+
+def save_state_baseline(directory: Path, baseline) -> str:
+    """Persist a baseline learnt online (a dated copy and ``baseline.json``); its path."""
+    from airbrake_diag.io.baseline_file import save_baseline
+
+    directory.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    save_baseline(baseline, directory / f"baseline-{stamp}.json")
+    target = directory / STATE_BASELINE
+    save_baseline(baseline, target)
+    return str(target)
 
 
 def log_path(template: str, started: datetime) -> Path:
@@ -82,11 +150,27 @@ def run(args: argparse.Namespace) -> int:
     choice = choose_bus(args, vehicle.bus)
     bus = choice.config
     vehicle = dataclasses.replace(vehicle, bus=bus)
+    if args.commission is not None and args.commission < 1:
+        raise AirbrakeDiagError("--commission N: N must be 1 or more")
+    if args.stroke and args.commission is None:
+        raise AirbrakeDiagError("--stroke applies to --commission only")
+    vehicle, baseline_text = choose_baseline(args, vehicle)
+    commissioner = None
+    if args.commission is not None:
+        from airbrake_diag.cli.commission import parse_strokes
+        from airbrake_diag.diagnostics.commissioning import (
+            CommissioningConfig,
+            OnlineCommissioner,
+        )
+
+        commissioner = OnlineCommissioner(
+            vehicle, parse_strokes(args.stroke, [c.id for c in vehicle.chambers]),
+            CommissioningConfig(min_applications=args.commission))
+    states = state_dir(args)
     # a missing interface or no CAN in the kernel: one line with the commands that fix it,
     # exit 2 (not a retry loop that ends in "0 received")
     check_bus_opens(choice)
     from airbrake_diag.io.mcap_log import McapLog  # the mcap package only when logging
-
     from airbrake_diag.outpath import check_output_path, output_error
 
     started = datetime.now(UTC)
@@ -114,7 +198,9 @@ def run(args: argparse.Namespace) -> int:
     events = None if args.quiet else sys.stderr
     live = start_sinks(args, vehicle)
     daemon = Daemon(vehicle, open_log, events=events, diagnostics=not args.no_diagnostics,
-                    stream=live.sink, bus_factory=lambda cfg: open_bus(cfg, choice.options))
+                    stream=live.sink, bus_factory=lambda cfg: open_bus(cfg, choice.options),
+                    commissioner=commissioner,
+                    on_baseline=lambda b: save_state_baseline(states, b))
     if not args.quiet:
         for url in live.urls:
             print(f"airbrake-diag run: {url}", file=sys.stderr, flush=True)
@@ -130,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"airbrake-diag run: {vehicle.name}: {bus.interface}:{bus.channel} -> {path}",
                   file=sys.stderr, flush=True)
+            print(f"airbrake-diag run: {baseline_text}", file=sys.stderr, flush=True)
         daemon.start()
         deadline = None if args.duration is None else t0 + args.duration
         while not daemon.stop_requested:

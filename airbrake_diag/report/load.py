@@ -50,11 +50,13 @@ def load_timing() -> TimingCriteria:
         raise ConfigError(f"cannot read the FMVSS 121 limits from {path}: {exc}") from exc
 
 
-def load_report(path: str | Path, vehicle: VehicleConfig | None = None) -> InspectionReport:
+def load_report(path: str | Path, vehicle: VehicleConfig | None = None,
+                baseline: str | Path | None = None) -> InspectionReport:
     """The inspection report of the log ``path`` (MCAP; or candump, then always replayed).
 
     ``vehicle``: the vehicle config to use; default the one stored in an MCAP log, else
-    (a candump log) the bench default.
+    (a candump log) the bench default. ``baseline``: a baseline file (or "table1") to judge
+    the log against: the log is then diagnosed again with it, whatever its /diag topics say.
 
     Raises
     ------
@@ -83,19 +85,22 @@ def load_report(path: str | Path, vehicle: VehicleConfig | None = None) -> Inspe
             raise ConfigError(f"{path}: the vehicle config has no chambers")
         messages, has_diag = _read(path, vehicle)
     note = None
-    if not has_diag:
+    if not has_diag or baseline is not None:
         with tempfile.TemporaryDirectory(prefix="airbrake-diag-report-") as tmp:
             out = Path(tmp) / "diagnostics.mcap"
-            summary, source, vehicle = replay_file(path, out, vehicle, diagnostics=True)
+            summary, source, vehicle = replay_file(path, out, vehicle, diagnostics=True,
+                                                   baseline=baseline)
             if summary.frames == 0:
                 raise LogFormatError(f"{path}: the log has no CAN frames to run the "
                                      f"diagnostics on")
             messages, _ = _read(out, vehicle)
             if not metadata:
                 metadata = read_metadata(out)
-        note = (f"The log has no diagnostics topics (/diag/...): its {summary.frames} frames "
-                f"({source.kind}) were replayed through the pipeline and the diagnostics of "
-                f"airbrake-diag {__version__} for this report.")
+        why = (f"judged against the baseline {baseline}" if baseline is not None else
+               "The log has no diagnostics topics (/diag/...)")
+        note = (f"{why}: its {summary.frames} frames ({source.kind}) were replayed through "
+                f"the pipeline and the diagnostics of airbrake-diag {__version__} for this "
+                f"report.")
     if not any(m.topic.startswith("/chamber/") for m in messages):
         raise LogFormatError(f"{path}: no chamber data (/chamber/<id>) for the chambers of "
                              f"the vehicle config ({', '.join(c.id for c in vehicle.chambers)})")
