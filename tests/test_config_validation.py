@@ -506,15 +506,14 @@ def test_bad_whole_vehicle_value(tmp_path, text, expected):
 def test_log_chamber_types_load_under_the_strict_schema(tmp_path):
     """A log carries the chamber types as loaded (io.mcap_log.chamber_types_toml); replay
     rebuilds the vehicle from them, so they must pass the strict schema and give the same
-    limits and areas."""
+    chambers: limits, areas, Table V full stroke and rated volume."""
     v = load_vehicle(write_config(tmp_path, TRACTOR_TRAILER))
     log_dir = tmp_path / "log"
     log_dir.mkdir()
     (log_dir / "chamber_types.toml").write_text(chamber_types_toml(v))
     again = load_vehicle(write_config(log_dir, v.text))
-    assert [(c.id, c.area_m2, c.stroke_limit_mm, c.position, c.feed, c.slot)
-            for c in again.chambers] == [(c.id, c.area_m2, c.stroke_limit_mm, c.position,
-                                          c.feed, c.slot) for c in v.chambers]
+    assert again.chambers == v.chambers
+    assert again.chambers[2].full_stroke_mm == (63.5, 81.28)
 
 
 # --------------------------------------------------------------------------- check-config

@@ -865,12 +865,16 @@ class McapLog:
 
 def chamber_types_toml(vehicle: VehicleConfig) -> str:
     """A ``chamber_types.toml`` with the types the vehicle's chambers use, as resolved at
-    load time (area and the readjustment limit of each chamber's stroke kind), so that a log's
-    metadata rebuilds the same chambers."""
-    types: dict[str, dict[str, float]] = {}
+    load time (area, the readjustment limit of each chamber's stroke kind, FMVSS 121 Table V's
+    full stroke and rated volume), so that a log's metadata rebuilds the same chambers."""
+    types: dict[str, dict] = {}
     for c in vehicle.chambers:
         t = types.setdefault(c.type, {"area_m2": c.area_m2})
         t["long_stroke_limit_mm" if c.long_stroke else "standard_limit_mm"] = c.stroke_limit_mm
+        if c.full_stroke_mm is not None:
+            t["full_stroke_mm"] = list(c.full_stroke_mm)
+        if c.rated_volume_m3 is not None:
+            t["rated_volume_m3"] = c.rated_volume_m3
     lines = ["# chamber types of the vehicle as loaded (written by airbrake-diag)"]
     for name, t in types.items():
         t.setdefault("standard_limit_mm", t.get("long_stroke_limit_mm", 0.0))
