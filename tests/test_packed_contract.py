@@ -413,3 +413,29 @@ def test_packed_supply_from_air1():
     arb, data = codec.encode_air1(circuit1_kpa=616.0)
     s = codec.decode(RawFrame(2, arb, data))
     assert (s.kind, s.pressure_kpa) == ("supply", 616.0)
+
+
+def test_shipped_tractor_trailer_decodes_every_wheel():
+    """The shipped packed config: three modules by axle group, every wheel's pressure at
+    its slot, a chamber estimate per wheel per frame once the inputs are live."""
+    v = load_vehicle(ROOT / "configs" / "vehicle_tractor_trailer.toml")
+    codec = FrameCodec(v)
+    assert codec.contract == "packed"
+    modules = codec.pack_modules
+    assert modules == {
+        0x21: ("steer_left", "steer_right", None, None),
+        0x22: ("drive1_left", "drive1_right", "drive2_left", "drive2_right"),
+        0x23: ("trailer1_left", "trailer1_right", "trailer2_left", "trailer2_right")}
+    p = Pipeline(v)
+    recs: list = []
+    for k in range(20):
+        t = 2_000_000_000 + k * 10_000_000
+        recs += p.step(RawFrame(t, *codec.encode_treadle_supply(0.0, 0.0, 800.0, k)))
+        for sa, ids in modules.items():
+            values = [None if cid is None else 10.0 * (n + 1) for n, cid in enumerate(ids)]
+            recs += p.step(RawFrame(t + 100, *codec.encode_chamber_pack(values, k, sa)))
+    last = {e.chamber_id: e.measured_kpa for e in estimates(recs) if e.t_ns >= 2_190_000_000}
+    assert last == pytest.approx({cid: 10.0 * (n + 1) for ids in modules.values()
+                                  for n, cid in enumerate(ids) if cid is not None}, abs=1e-9)
+    assert not events(recs, "unknown_source") and not events(recs, "stale")
+    assert p.snapshot(0).rates_hz.keys() >= {c.id for c in v.chambers}
