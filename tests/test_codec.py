@@ -44,7 +44,11 @@ def test_not_available_values():
     assert j1939.not_available(0xFF, 8) and j1939.not_available(0xFE, 8)
     assert j1939.not_available(0xFB, 8) and not j1939.not_available(0xFA, 8)
     assert j1939.not_available(0xFB00, 16) and not j1939.not_available(0xFAFF, 16)
+    assert j1939.not_available(0xFB000000, 32) and not j1939.not_available(0xFAFFFFFF, 32)
     assert not j1939.not_available(0xFF, 4)
+    # the packed contract's 14-bit fields: the 16-bit ranges scaled to 14 bits
+    assert j1939.not_available(0x3EC0, 14) and not j1939.not_available(0x3EBF, 14)
+    assert j1939.not_available(0x3FFF, 14)
 
 
 def test_dbc_contract_resolution_and_ids(vehicle):
@@ -83,6 +87,10 @@ def test_unknown_sources_and_foreign_traffic(codec):
     arb, data = codec.encode_chamber(100.0, 1, 0x55)
     problem = codec.decode(RawFrame(1, arb, data))
     assert isinstance(problem, DecodeProblem) and problem.kind == "unknown_source"
+    # it names the message and the sender (the pipeline counts unconfigured sources by them)
+    assert (problem.message, problem.source_address) == ("ABD_Chamber", 0x55)
+    assert codec.decode_all(RawFrame(1, arb, data)) == [problem]
+    assert codec.decode_all(RawFrame(1, 0x0CF00400, bytes(8))) == []
     # a frame of another PGN (EEC1) is not ours: ignored, not an error
     assert codec.decode(RawFrame(1, 0x0CF00400, bytes(8))) is None
     # standard 11-bit frames and error frames are not decoded
