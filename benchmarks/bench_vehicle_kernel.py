@@ -51,10 +51,14 @@ from airbrake_diag.model import kernel  # noqa: E402
 from airbrake_diag.model import vehicle_kernel as vk  # noqa: E402
 from airbrake_diag.model.params import load_params  # noqa: E402
 from airbrake_diag.model.vehicle_model import (  # noqa: E402
-    VehicleModel, load_topology, topology_from_mapping,
+    VehicleModel,
+    load_topology,
+    topology_from_mapping,
 )
 from airbrake_diag.sim.scenarios import (  # noqa: E402
-    PLUNGER_TRAVEL_FULL_M, build_scenario, full_force_n,
+    PLUNGER_TRAVEL_FULL_M,
+    build_scenario,
+    full_force_n,
 )
 from airbrake_diag.units import psig_to_abs_pa  # noqa: E402
 
@@ -130,7 +134,8 @@ class Case:
     def run_c(self, dll: ctypes.CDLL) -> np.ndarray:
         m = self.model
         p = np.ascontiguousarray(self.p0.copy())
-        state = np.array([self.disc0[vk.D_XPE]])
+        n_k = m._kp.shape[0]
+        state = np.array([self.disc0[vk.D_XPE], self.disc0[vk.D_PHASE0 + n_k]])
         ix = np.array([kernel.PARAM_NAMES.index(name) for name in C_PRM_NAMES], dtype=np.int64)
         vc = np.array([vk.VOLUME_COLUMNS.index(c) for c in C_VOL_COLUMNS], dtype=np.int64)
         vp = np.ascontiguousarray(m._vp)

@@ -6,7 +6,6 @@ shipped vehicles (``configs/vehicle_*.toml``) and on small topologies built in t
 
 from __future__ import annotations
 
-import ctypes
 import importlib.util
 import shutil
 from pathlib import Path
@@ -17,10 +16,18 @@ import pytest
 from airbrake_diag.errors import ConfigError
 from airbrake_diag.model import BrakeModel, Faults
 from airbrake_diag.model.vehicle_model import (
-    ChamberFaults, VehicleModel, chamber_model_params, load_topology, topology_from_mapping,
+    ChamberFaults,
+    VehicleModel,
+    chamber_model_params,
+    load_topology,
+    topology_from_mapping,
 )
 from airbrake_diag.sim.scenarios import (
-    PLUNGER_TRAVEL_FULL_M, InputSeries, build_scenario, force_for_gauge_n, full_force_n,
+    PLUNGER_TRAVEL_FULL_M,
+    InputSeries,
+    build_scenario,
+    force_for_gauge_n,
+    full_force_n,
 )
 from airbrake_diag.units import PSI_PA
 from airbrake_diag.vehicle import load_vehicle
@@ -84,9 +91,9 @@ def hold_series(topo, gauge_pa, hold_s=2.0, rate_hz=1000.0):
 # ------------------------------------------------------------------ bench equivalence
 def test_bench_topology_equals_the_bench_brake_model_over_a_snap_application():
     """configs/vehicle_bench.toml through the vehicle model = BrakeModel (kernel.py), < 0.1 kPa
-    at every 1 kHz sample of snap_100 (apply, hold, release), against both the vehicle model's own
-    Type-20 chamber and the chamber the pipeline uses (vehicle.model_for: the chamber_types.toml area), which
-    are the same chamber."""
+    at every 1 kHz sample of snap_100 (apply, hold, release), against both the vehicle
+    model's own Type-20 chamber and the chamber the pipeline uses (vehicle.model_for: the
+    chamber_types.toml area), which are the same chamber."""
     topo = load_topology(CONFIGS / "vehicle_bench.toml")
     inputs, r = snap_run(topo)
     vehicle = load_vehicle(CONFIGS / "vehicle_bench.toml")
@@ -219,8 +226,8 @@ def test_mass_is_conserved_through_lines_chambers_and_the_relay_reservoir():
     """Snap application held (no exhaust): each volume on the treadle gains exactly the air its
     inlet admitted (reference: the regulated supply, constant); the relay's reservoir loses
     exactly what its inlets gave minus what its charging orifice brought (isothermal tank);
-    the relay's chambers gain what the inlets gave, to the accuracy of their moving (reservoir)
-    temperature reference."""
+    the relay's junction passes on what its inlet admits; the relay's chambers gain it, to the
+    accuracy of their moving (reservoir) temperature reference."""
     topo = relay_topology(n_chambers=4, delay_s=0.017)
     model = topo.model
     ps = model.flow.p_atm_pa + 100.0 * PSI_PA
@@ -237,19 +244,19 @@ def test_mass_is_conserved_through_lines_chambers_and_the_relay_reservoir():
     line = m.volume_air_mass_kg(ps, t_o)[n_ch] - mass0[n_ch]
     assert line > 1e-4
     # exact but for the stage clamps at supply pressure, which the line reaches
-    assert abs(line - pm[0, n_ch] - pm[4, n_ch]) < 1e-5 * line
-    inlets = pm[0, :n_ch].sum()
+    assert abs(line - pm[0, n_ch]) < 1e-5 * line
+    inlets = m.relay_inlet_mass_kg("r")
     charge = m.relay_port_mass_kg("r")
     res_loss = res0 - m.reservoir_air_mass_kg("r")
     assert charge > 0.0 and inlets > 0.01
     assert abs(res_loss - (inlets - charge)) < 1e-9 * inlets
+    # the massless junction passes on what the inlet admits
+    assert abs(pm[0, :n_ch].sum() - inlets) < 1e-6 * inlets
     # chambers: the mass form's reference is the relay's supply, which fell over the run
     p_res = m.relay_supply_pa("r")
     assert 0.9 * res_pa0 < p_res < res_pa0
     gained = (m.volume_air_mass_kg(p_res, t_o) - mass0)[:n_ch].sum()
     assert abs(gained - inlets) < 0.01 * inlets
-    # what the relay's chambers pass each other sums to zero
-    assert abs(pm[4, :n_ch].sum()) < 1e-12
 
 
 def test_a_leak_and_a_restriction_act_on_their_own_wheel(trailer_snap):
@@ -268,7 +275,7 @@ def test_a_leak_and_a_restriction_act_on_their_own_wheel(trailer_snap):
         m = VehicleModel(topo, supply_pa=held.supply_pa[0], faults=faults)
         runs.append(m.run_series(held.t_s, held.pedal_force_n, held.plunger_m,
                                  held.supply_pa).chamber_pa[-1])
-        made_up.append(m.port_mass_kg[0, :len(topo.chambers)].copy())
+        made_up.append(m.relay_inlet_mass_kg("tractor_rear"))
     col = r0.chamber_ids.index
     sag = (runs[0] - runs[1]) / KPA
     rear = [col(c) for c in ("drive1_left", "drive1_right", "drive2_left", "drive2_right")]
@@ -276,10 +283,10 @@ def test_a_leak_and_a_restriction_act_on_their_own_wheel(trailer_snap):
     assert all(0.2 < sag[k] < 3.0 for k in rear)
     others = [k for k in range(len(sag)) if k not in rear]
     assert all(abs(sag[k]) < 0.05 for k in others)
-    # the rear relay's inlets admitted the leaked air on top of the fault-free run's
+    # the make-up: the rear relay's inlet admitted most of the leaked air on top of the
+    # fault-free run's (the rest came out of the four chambers' sag and the thermal reference)
     leaked = -m.port_mass_kg[2, col("drive1_left")]
-    assert leaked > 0.0
-    assert sum(made_up[1][k] - made_up[0][k] for k in rear) == pytest.approx(leaked, rel=0.05)
+    assert 0.5 * leaked < made_up[1] - made_up[0] < leaked
     _i, r = snap_run(topo, rate_hz=10000.0,
                      faults={"steer_left": ChamberFaults(flow_area_scale=0.5)})
     psi = (r.chamber_pa - topo.model.flow.p_atm_pa) / PSI_PA

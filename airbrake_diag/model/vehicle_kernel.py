@@ -40,13 +40,15 @@ volume's own line factor: inlet f(P_o, A_in,v s_o) from the valve's supply, exha
 f(P_o, A_ex,v s_o) to atmosphere, leak f(P_o, A_leak,o) to atmosphere, with
 s_o = line factor of the valve x the volume's restriction. Each output has its own line (the
 bench calibration shows the line, not the seat, limits the flow: the line factor is 0.065),
-so a restricted hose slows its own chamber only. Outputs of one valve share its delivery
-port, so they also exchange air with each other through their two lines in series (area
-a_i a_j / sqrt(a_i^2 + a_j^2), each line's area at full valve lift): without it two lines of
-different volumes left at hold would stay at different pressures. The delivery pressure P_d
-in a valve's balance is the mean pressure of its outputs. For the bench's single chamber
-that is the chamber pressure and there is no exchange: the bench model is the one-output
-case and gives the same numbers.
+so a restricted hose slows its own chamber only. A valve with one output is exactly the
+bench: one orifice from the supply, the seat's curtain area times the line factor (the bench
+calibration lumps seat, port and line into it). A valve with several outputs fills a massless
+delivery junction through its bare seat and each output through its own hose, the line's
+area at full lift (2 pi r x_max times the line factor and the output's restriction); the
+junction pressure balances the flows (:func:`junction_pressure`). So a larger or restricted
+chamber fills through its own hose, and outputs at hold equalise through the junction. The
+delivery pressure P_d in a valve's balance is the mean pressure of its outputs (for the
+bench's single chamber, the chamber pressure itself).
 
 Numerics (as in the bench kernel, see its docstring): (4.65) in conservative mass form with
 the chamber air mass as the RK4 variable, the isentropic temperature reference of each volume
@@ -65,8 +67,22 @@ import numba
 import numpy as np
 
 from airbrake_diag.model.kernel import (
-    C_D, CHOKED, CRIT, GAMMA, P_ATM, PHASE_EXHAUST, PHASE_HOLD, R_GAS, T_ATM, T_O, T_RES,
-    _bounded, _clamp, _nozzle, _phase, treadle_valve,
+    C_D,
+    CHOKED,
+    CRIT,
+    GAMMA,
+    P_ATM,
+    PHASE_EXHAUST,
+    PHASE_HOLD,
+    R_GAS,
+    T_ATM,
+    T_O,
+    T_RES,
+    _bounded,
+    _clamp,
+    _nozzle,
+    _phase,
+    treadle_valve,
 )
 
 #: Columns of the volume table ``vp`` (one row per chamber or control line).
@@ -93,12 +109,12 @@ VALVE_COLUMNS = (
 N_KCOL = len(VALVE_COLUMNS)
 VALVE_TREADLE, VALVE_FOLLOWER, VALVE_RELAY = 0, 1, 2
 
-#: Discrete state ``disc``: x_pe reference of (4.17) [m], history head, then one phase per valve.
+#: Discrete state ``disc``: x_pe reference of (4.17) [m], history head, then one phase per valve,
+#: then one junction pressure [Pa abs] per valve (the warm start of the next step's root).
 D_XPE, D_HEAD, D_PHASE0 = 0, 1, 2
 
-#: Rows of the per-volume flow diagnostics ``vflow`` [kg/s], RK4-weighted step means: inlet,
-#: exhaust, leak, and the equalising flow from the other outputs of the same valve.
-F_IN, F_EX, F_LEAK, F_EQ = 0, 1, 2, 3
+#: Rows of the per-volume flow diagnostics ``vflow`` [kg/s], RK4-weighted step means.
+F_IN, F_EX, F_LEAK = 0, 1, 2
 
 _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 
@@ -153,7 +169,8 @@ def scaled_mass(p, vp, o, p_atm, gamma):
 @_jit
 def pressure_from_scaled_mass(c, vp, o, gamma):
     """Inverse of :func:`scaled_mass` [Pa abs]: closed form in volume phases 1 and 3 of (4.55)
-    (and for a line), safeguarded Newton in phase 2 (as :func:`kernel.chamber_pressure_from_mass`)."""
+    (and for a line), safeguarded Newton in phase 2 (as
+    :func:`kernel.chamber_pressure_from_mass`)."""
     if c <= 0.0:
         return 0.0
     v_o1 = vp[o, V_VO1]
@@ -241,18 +258,131 @@ def valve_openings(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, kp, out_ptr, 
 
 
 @_jit
+def _junction_net(pj, p, a, b, out_idx, vp, hose_full, ps_v, area_in, area_ex, prm):
+    """Net mass flow [kg/s] into a valve's (massless) delivery junction at pressure ``pj``:
+    (4.66) in from the supply through the inlet seat and out through the exhaust seat, minus
+    what the outputs' hoses take."""
+    c_d = prm[C_D]
+    gamma = prm[GAMMA]
+    r_gas = prm[R_GAS]
+    crit = prm[CRIT]
+    choked = prm[CHOKED]
+    t_o = prm[T_O]
+    net = (_nozzle(pj, ps_v, t_o, area_in, c_d, gamma, r_gas, crit, choked)
+           + _nozzle(pj, prm[P_ATM], prm[T_ATM], area_ex, c_d, gamma, r_gas, crit, choked))
+    for j in range(a, b):
+        o = out_idx[j]
+        net -= _nozzle(p[o], pj, t_o, hose_full * vp[o, V_SCALE], c_d, gamma, r_gas, crit,
+                       choked)
+    return net
+
+
+#: Width [Pa] to which :func:`junction_pressure` brackets the junction pressure. The flows
+#: are booked so that the junction passes on exactly what it receives whatever this width
+#: (see :func:`stage_flows`): it bounds a pressure error, not a mass error.
+JUNCTION_ATOL_PA = 0.5
+#: First step [Pa] of the bracket search from the warm start (then x4 per step): about what
+#: the junction moves in half an RK4 step of a fast application.
+JUNCTION_STEP_PA = 20.0
+
+
+@_jit
+def junction_pressure(p, a, b, out_idx, vp, hose_full, ps_v, area_in, area_ex, prm, x0):
+    """Pressure [Pa abs] of a valve's delivery junction: the root of :func:`_junction_net`.
+
+    The net inflow falls strictly as the junction pressure rises, so the root is unique and
+    lies between the lowest and highest of the outputs' pressures, the supply (inlet open) and
+    atmosphere (exhaust open). Searched from the warm start ``x0`` (the last stage's root)
+    with a growing step until the sign changes, then narrowed by the Illinois variant of
+    regula falsi (safe against the square-root slope of (4.66) at equal pressures) to
+    :data:`JUNCTION_ATOL_PA`.
+    """
+    lo = p[out_idx[a]]
+    hi = lo
+    for j in range(a, b):
+        lo = min(lo, p[out_idx[j]])
+        hi = max(hi, p[out_idx[j]])
+    if area_in > 0.0:
+        lo = min(lo, ps_v)
+        hi = max(hi, ps_v)
+    if area_ex > 0.0:
+        lo = min(lo, prm[P_ATM])
+        hi = max(hi, prm[P_ATM])
+    if hi - lo <= JUNCTION_ATOL_PA:
+        return 0.5 * (lo + hi)
+    x = min(max(x0, lo), hi)
+    gx = _junction_net(x, p, a, b, out_idx, vp, hose_full, ps_v, area_in, area_ex, prm)
+    if gx == 0.0:
+        return x
+    step = JUNCTION_STEP_PA
+    # grow a bracket from the warm start towards the root (up while the net inflow is > 0)
+    while True:
+        if gx > 0.0:
+            y = min(x + step, hi)
+        else:
+            y = max(x - step, lo)
+        gy = _junction_net(y, p, a, b, out_idx, vp, hose_full, ps_v, area_in, area_ex, prm)
+        if gy == 0.0:
+            return y
+        if (gy > 0.0) != (gx > 0.0):
+            break
+        if y == hi or y == lo:
+            return y  # the root is at the bound (to round-off)
+        x = y
+        gx = gy
+        step *= 4.0
+    if x < y:
+        lo, g_lo, hi, g_hi = x, gx, y, gy
+    else:
+        lo, g_lo, hi, g_hi = y, gy, x, gx
+    side = 0
+    z = 0.5 * (lo + hi)
+    for _ in range(100):
+        if hi - lo <= JUNCTION_ATOL_PA:
+            break
+        z = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
+        if not lo < z < hi:
+            z = 0.5 * (lo + hi)
+        gz = _junction_net(z, p, a, b, out_idx, vp, hose_full, ps_v, area_in, area_ex, prm)
+        if gz == 0.0:
+            return z
+        if gz > 0.0:
+            lo = z
+            g_lo = gz
+            if side == 1:
+                g_hi *= 0.5
+            side = 1
+        else:
+            hi = z
+            g_hi = gz
+            if side == -1:
+                g_lo *= 0.5
+            side = -1
+    return z
+
+
+@_jit
 def stage_flows(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, vp, kp, out_ptr, out_idx,
                 wk, kv, kr, vflow, kflow):
     """Net mass flows [kg/s] into every volume (``kv``) and reservoir (``kr``) at one stage.
 
-    ``vflow[F_IN/F_EX/F_LEAK/F_EQ, o]`` receive the port flows of each volume (positive into it),
+    ``vflow[F_IN/F_EX/F_LEAK, o]`` receive the port flows of each volume (positive into it),
     ``kflow[0, v]`` a valve's charge flow into its reservoir, ``kflow[1, v]`` its bounded inlet
-    lift and ``kflow[2, v]`` its bounded exhaust lift. ``wk`` is a work array (5, n_valve).
+    lift, ``kflow[2, v]`` its bounded exhaust lift and ``kflow[3, v]`` the flow its inlet takes
+    from its supply. ``wk`` is a work array (5, n_valve); ``wk[4]`` ends holding each valve's
+    junction pressure (its mean output pressure for a single-output valve).
+
+    A valve with one output feeds it as the bench kernel does: one orifice, the seat's curtain
+    area times the line factor (4.51). A valve with several outputs fills a massless delivery
+    junction through the bare seat (2 pi r x, (4.51)) and each output through its own hose
+    (the line's area at full lift, 2 pi r x_max times the line factor and the output's
+    restriction): the junction pressure balances the flows (:func:`junction_pressure`).
     """
     pd = wk[0]
     ps = wk[1]
     x_in = wk[2]
     x_ex = wk[3]
+    pj = wk[4]
     valve_openings(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, kp, out_ptr, out_idx,
                    pd, ps, x_in, x_ex)
     c_d = prm[C_D]
@@ -263,6 +393,7 @@ def stage_flows(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, vp, kp, out_ptr,
     p_atm = prm[P_ATM]
     t_o = prm[T_O]
     t_atm = prm[T_ATM]
+    two_pi = 2.0 * math.pi
     for v in range(kp.shape[0]):
         lift_in = _bounded(x_in[v], kp[v, K_LIN])
         lift_ex = 0.0 if lift_in > 0.0 else _bounded(x_ex[v], kp[v, K_LEX])
@@ -275,47 +406,64 @@ def stage_flows(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, vp, kp, out_ptr,
                             choked)
             kflow[0, v] = m_chg
             kr[v] = m_chg
-    for o in range(vp.shape[0]):
-        v = int(vp[o, V_VALVE])
-        area_scale = 2.0 * math.pi * kp[v, K_AFAC] * vp[o, V_SCALE]
-        m_in = _nozzle(p[o], ps[v], t_o, area_scale * kp[v, K_RIN] * kflow[1, v], c_d, gamma,
-                       r_gas, crit, choked)
-        m_ex = _nozzle(p[o], p_atm, t_atm, area_scale * kp[v, K_REX] * kflow[2, v], c_d,
-                       gamma, r_gas, crit, choked)
-        m_leak = _nozzle(p[o], p_atm, t_atm, vp[o, V_LEAK], c_d, gamma, r_gas, crit, choked)
-        vflow[F_IN, o] = m_in
-        vflow[F_EX, o] = m_ex
-        vflow[F_LEAK, o] = m_leak
-        vflow[F_EQ, o] = 0.0
-        kv[o] = m_in + m_ex + m_leak
-        if kp[v, K_VRES] > 0.0:
-            kr[v] -= m_in
-    # outputs of one valve share its delivery port: they equalise through their own lines in
-    # series (the line capacity: its area at full valve lift), also while the valve holds
-    for v in range(kp.shape[0]):
         a = out_ptr[v]
         b = out_ptr[v + 1]
-        if b - a < 2:
-            continue
-        full = 2.0 * math.pi * kp[v, K_AFAC] * kp[v, K_RIN] * kp[v, K_LIN]
-        for i in range(a, b):
-            oi = out_idx[i]
-            ai = full * vp[oi, V_SCALE]
-            for j in range(i + 1, b):
-                oj = out_idx[j]
-                aj = full * vp[oj, V_SCALE]
-                a_eff = ai * aj / math.sqrt(ai * ai + aj * aj)
-                m_eq = _nozzle(p[oi], p[oj], t_o, a_eff, c_d, gamma, r_gas, crit, choked)
-                vflow[F_EQ, oi] += m_eq
-                vflow[F_EQ, oj] -= m_eq
-                kv[oi] += m_eq
-                kv[oj] -= m_eq
+        m_valve = 0.0
+        if b - a == 1:
+            o = out_idx[a]
+            area_scale = two_pi * kp[v, K_AFAC] * vp[o, V_SCALE]
+            m_in = _nozzle(p[o], ps[v], t_o, area_scale * kp[v, K_RIN] * lift_in, c_d, gamma,
+                           r_gas, crit, choked)
+            m_ex = _nozzle(p[o], p_atm, t_atm, area_scale * kp[v, K_REX] * lift_ex, c_d,
+                           gamma, r_gas, crit, choked)
+            vflow[F_IN, o] = m_in
+            vflow[F_EX, o] = m_ex
+            kv[o] = m_in + m_ex
+            m_valve = m_in
+            pj[v] = p[o]
+        elif b - a > 1:
+            area_in = two_pi * kp[v, K_RIN] * lift_in
+            area_ex = two_pi * kp[v, K_REX] * lift_ex
+            hose_full = two_pi * kp[v, K_AFAC] * kp[v, K_RIN] * kp[v, K_LIN]
+            x = junction_pressure(p, a, b, out_idx, vp, hose_full, ps[v], area_in, area_ex,
+                                  prm, pj[v])
+            pj[v] = x
+            total = 0.0
+            a_sum = 0.0
+            for j in range(a, b):
+                o = out_idx[j]
+                m = _nozzle(p[o], x, t_o, hose_full * vp[o, V_SCALE], c_d, gamma, r_gas,
+                            crit, choked)
+                kv[o] = m
+                total += m
+                a_sum += vp[o, V_SCALE]
+            # book the seats so that the junction passes on exactly what it receives: the open
+            # seat carries the hoses' total; at hold the residual of the root goes back to the
+            # hoses in proportion to their areas
+            if lift_in > 0.0:
+                m_valve = total
+            elif lift_ex <= 0.0:
+                for j in range(a, b):
+                    o = out_idx[j]
+                    kv[o] -= total * vp[o, V_SCALE] / a_sum
+            for j in range(a, b):
+                o = out_idx[j]
+                m = kv[o]
+                vflow[F_IN, o] = m if m > 0.0 else 0.0
+                vflow[F_EX, o] = m if m < 0.0 else 0.0
+        kflow[3, v] = m_valve
+        if kp[v, K_VRES] > 0.0:
+            kr[v] -= m_valve
+    for o in range(vp.shape[0]):
+        m_leak = _nozzle(p[o], p_atm, t_atm, vp[o, V_LEAK], c_d, gamma, r_gas, crit, choked)
+        vflow[F_LEAK, o] = m_leak
+        kv[o] += m_leak
 
 
 #: Row count of the per-volume work array of :func:`rk4_step`.
-N_WORK_V = 12
+N_WORK_V = 11
 #: Row count of the per-valve work array of :func:`rk4_step`.
-N_WORK_K = 13
+N_WORK_K = 14
 
 
 @_jit
@@ -324,8 +472,8 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
     """Advance the vehicle in place by one classical RK4 step of ``dt`` [s], inputs held.
 
     ``p`` volume pressures, ``p_res`` valve reservoir pressures [Pa abs], ``disc`` discrete
-    state (``D_*``), ``hist`` control-line history (n_valve, L). ``vflow`` (4, n_vol) and
-    ``kflow`` (3, n_valve) end holding the RK4-weighted (1, 2, 2, 1)/6 means of the stage
+    state (``D_*``), ``hist`` control-line history (n_valve, L). ``vflow`` (3, n_vol) and
+    ``kflow`` (4, n_valve) end holding the RK4-weighted (1, 2, 2, 1)/6 means of the stage
     flows, so that a flow times ``dt`` is the mass that crossed the port in the step.
     ``wv`` (N_WORK_V, n_vol) and ``wk`` (N_WORK_K, n_valve) are work arrays.
     """
@@ -346,7 +494,6 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
     f_ex_acc = wv[8]
     f_lk_acc = wv[9]
     p_stage = wv[10]
-    f_eq_acc = wv[11]
     pr0 = wk[5]
     kr = wk[6]
     accr = wk[7]
@@ -355,12 +502,15 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
     lin_acc = wk[10]
     lex_acc = wk[11]
     pr_stage = wk[12]
+    vin_acc = wk[13]
     head = int(disc[D_HEAD])
     L = hist.shape[1]
     for v in range(n_k):
         d = int(kp[v, K_DELAY])
         ctrl[v] = hist[v, (head - d) % L] if kp[v, K_KIND] == VALVE_RELAY else 0.0
     x_pe = disc[D_XPE]
+    for v in range(n_k):
+        wk[4, v] = disc[D_PHASE0 + n_k + v]
     # step start: openings fix each volume's thermal reference and the clamps
     valve_openings(p, p_res, p_sup, f_p, x_p, x_pe, ctrl, prm, kp, out_ptr, out_idx,
                    wk[0], wk[1], wk[2], wk[3])
@@ -383,13 +533,13 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
         f_in_acc[o] = 0.0
         f_ex_acc[o] = 0.0
         f_lk_acc[o] = 0.0
-        f_eq_acc[o] = 0.0
     for v in range(n_k):
         pr0[v] = p_res[v]
         accr[v] = 0.0
         krk[v] = 0.0
         lin_acc[v] = 0.0
         lex_acc[v] = 0.0
+        vin_acc[v] = 0.0
     for stage in range(4):
         if stage == 0:
             h = 0.0
@@ -420,23 +570,23 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
             f_in_acc[o] += w * vflow[F_IN, o]
             f_ex_acc[o] += w * vflow[F_EX, o]
             f_lk_acc[o] += w * vflow[F_LEAK, o]
-            f_eq_acc[o] += w * vflow[F_EQ, o]
         for v in range(n_k):
             accr[v] += w * kr[v]
             krk[v] += w * kflow[0, v]
             lin_acc[v] += w * kflow[1, v]
             lex_acc[v] += w * kflow[2, v]
+            vin_acc[v] += w * kflow[3, v]
     for o in range(n_vol):
         vflow[F_IN, o] = f_in_acc[o] / 6.0
         vflow[F_EX, o] = f_ex_acc[o] / 6.0
         vflow[F_LEAK, o] = f_lk_acc[o] / 6.0
-        vflow[F_EQ, o] = f_eq_acc[o] / 6.0
         p[o] = _clamp(pressure_from_scaled_mass(mu0[o] + dt / 6.0 * sc[o] * acc[o], vp, o,
                                                 gamma), lo[o], hi[o])
     for v in range(n_k):
         kflow[0, v] = krk[v] / 6.0
         kflow[1, v] = lin_acc[v] / 6.0
         kflow[2, v] = lex_acc[v] / 6.0
+        kflow[3, v] = vin_acc[v] / 6.0
         if kp[v, K_VRES] > 0.0:
             krr = r_gas * prm[T_RES] / kp[v, K_VRES]
             p_res[v] = _clamp(pr0[v] + dt / 6.0 * krr * accr[v], min(p_atm, pr0[v]),
@@ -449,6 +599,8 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
         disc[D_PHASE0 + v] = ph
         if v == 0 and ph != PHASE_EXHAUST:
             disc[D_XPE] = x_p
+    for v in range(n_k):
+        disc[D_PHASE0 + n_k + v] = wk[4, v]
     head = (head + 1) % L
     disc[D_HEAD] = head
     for v in range(n_k):
@@ -482,9 +634,9 @@ def advance(p, p_res, disc, hist, f_p, x_p, p_sup, t_span, dt, prm, vp, kp, out_
             mass[0, o] += vflow[F_IN, o] * h
             mass[1, o] += vflow[F_EX, o] * h
             mass[2, o] += vflow[F_LEAK, o] * h
-            mass[4, o] += vflow[F_EQ, o] * h
         for v in range(n_k):
             mass[3, v] += kflow[0, v] * h
+            mass[4, v] += kflow[3, v] * h
         steps += 1
     return steps
 

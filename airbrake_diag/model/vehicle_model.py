@@ -18,9 +18,10 @@ here; unknown keys are left to the config loader.
 Chamber types (ASSUMPTIONS, docs/model.md "The whole vehicle"): a Type-N chamber has N in^2 of
 diaphragm area A_b (FMVSS 121 Table V) and Table I's Type-20 return-spring preload F_kbi, rate
 K_b (so the same push-out pressure, 4.0 psi: no public source gives another) and dead volume
-V_o1 scaled by N/20, plus the chamber's ``hose_volume_m3``. The healthy stroke at shoe contact x_bmax is Table I's
-25.4 mm up to Type 24 and 38.1 mm (1 1/2 in, the low end of the healthy automatic-adjuster
-stroke of a Type 30 in the Peterbilt manual, vehicle-facts.md section 2) for Types 30 and 36.
+V_o1 scaled by N/20, plus the chamber's ``hose_volume_m3``. The healthy stroke at shoe contact
+x_bmax is Table I's 25.4 mm up to Type 24 and 38.1 mm (1 1/2 in, the low end of the healthy
+automatic-adjuster stroke of a Type 30 in the Peterbilt manual, vehicle-facts.md section 2)
+for Types 30 and 36.
 The model sees the service side of a spring-brake chamber; the parking side is held released
 (its section charged), so it adds no force and no volume to the service side.
 """
@@ -519,13 +520,14 @@ class VehicleModel:
         sup = self._p_atm if supply_pa is None else float(supply_pa)
         self._p = np.full(n_vol, p0)
         self._p_res = np.full(n_v, sup)
-        self._disc = np.zeros(vk.D_PHASE0 + n_v)
+        self._disc = np.zeros(vk.D_PHASE0 + 2 * n_v)
+        self._disc[vk.D_PHASE0 + n_v:] = p0
         self._hist = np.full((n_v, max_delay + 1), p0)
-        self._vflow = np.zeros((4, n_vol))
-        self._kflow = np.zeros((3, n_v))
+        self._vflow = np.zeros((3, n_vol))
+        self._kflow = np.zeros((4, n_v))
         #: accumulated port masses [kg]: rows inlet, exhaust, leak per volume (chambers, then
-        #: control lines), row 3 the reservoir charge per valve, row 4 the air from the other
-        #: outputs of the same valve (positive into the volume)
+        #: control lines; positive into the volume), row 3 the reservoir charge per valve, row 4
+        #: what each valve's inlet took from its supply (valves in ``valve_names`` order)
         self.port_mass_kg = np.zeros((5, max(n_vol, n_v)))
         self._inputs = (0.0, 0.0, sup)
 
@@ -632,6 +634,10 @@ class VehicleModel:
     def relay_port_mass_kg(self, relay_id: str) -> float:
         """Air [kg] that has entered a relay's reservoir through its charging orifice."""
         return float(self.port_mass_kg[3, self._relay_valve[relay_id]])
+
+    def relay_inlet_mass_kg(self, relay_id: str) -> float:
+        """Air [kg] a relay's inlet has taken from its supply (reservoir)."""
+        return float(self.port_mass_kg[4, self._relay_valve[relay_id]])
 
     def outputs_of(self, relay_id: str) -> tuple[str, ...]:
         """Chamber ids a relay valve feeds."""

@@ -5,7 +5,9 @@
  * The same computation as airbrake_diag/model/vehicle_kernel.py for the topology "one treadle
  * valve, n chambers on its primary delivery": per RK4 stage the treadle valve's force balances
  * (4.15)/(4.17) at the mean delivery pressure, the lift bound, the isentropic nozzle flow (4.66)
- * into and out of each chamber plus its leak and between the chambers (their lines in series), the conservative (mass) form of (4.65) with the
+ * into and out of each chamber plus its leak (with several chambers: the bare seat into a
+ * massless delivery junction solved by Illinois regula falsi, one hose to each chamber), the
+ * conservative (mass) form of (4.65) with the
  * pressure recovered from the scaled mass by (4.52)/(4.55)/(4.58) (closed form or safeguarded
  * Newton), stage clamps, thermal references fixed over a step, and the x_pe update of (4.17)
  * after the step. Plain loops, no SIMD intrinsics: what a C programmer would write first.
@@ -95,8 +97,59 @@ static void treadle(double p_pd, double p_s, double f_p, double x_p, double x_pe
     *x_ppe = (v[IX_KSS] * x_pe - f_p + v[IX_L1] + (p_pd - p_atm) * v[IX_APP]) / v[IX_L2];
 }
 
+#define JUNCTION_ATOL_PA 0.5
+#define JUNCTION_STEP_PA 20.0
+
+/* net inflow [kg/s] into the treadle's massless delivery junction at pressure pj */
+static double junction_net(double pj, int n, const double *p, const double *tab, double hose,
+                           double p_s, double a_in, double a_ex, const prm_t *q) {
+    double net = nozzle(pj, p_s, q->v[IX_TO], a_in, q)
+               + nozzle(pj, q->v[IX_PATM], q->v[IX_TATM], a_ex, q);
+    for (int o = 0; o < n; o++)
+        net -= nozzle(p[o], pj, q->v[IX_TO], hose * tab[(size_t)o * N_VC + VC_SCALE], q);
+    return net;
+}
+
+/* root of junction_net: warm start, growing bracket, Illinois regula falsi */
+static double junction(int n, const double *p, const double *tab, double hose, double p_s,
+                       double a_in, double a_ex, const prm_t *q, double x0) {
+    double lo = p[0], hi = p[0];
+    for (int o = 0; o < n; o++) { lo = fmin(lo, p[o]); hi = fmax(hi, p[o]); }
+    if (a_in > 0.0) { lo = fmin(lo, p_s); hi = fmax(hi, p_s); }
+    if (a_ex > 0.0) { lo = fmin(lo, q->v[IX_PATM]); hi = fmax(hi, q->v[IX_PATM]); }
+    if (hi - lo <= JUNCTION_ATOL_PA) return 0.5 * (lo + hi);
+    double x = fmin(fmax(x0, lo), hi);
+    double gx = junction_net(x, n, p, tab, hose, p_s, a_in, a_ex, q);
+    if (gx == 0.0) return x;
+    double step = JUNCTION_STEP_PA, y, gy;
+    for (;;) {
+        y = gx > 0.0 ? fmin(x + step, hi) : fmax(x - step, lo);
+        gy = junction_net(y, n, p, tab, hose, p_s, a_in, a_ex, q);
+        if (gy == 0.0) return y;
+        if ((gy > 0.0) != (gx > 0.0)) break;
+        if (y == hi || y == lo) return y;
+        x = y; gx = gy; step *= 4.0;
+    }
+    double g_lo, g_hi;
+    if (x < y) { lo = x; g_lo = gx; hi = y; g_hi = gy; }
+    else { lo = y; g_lo = gy; hi = x; g_hi = gx; }
+    int side = 0;
+    double z = 0.5 * (lo + hi);
+    for (int it = 0; it < 100; it++) {
+        if (hi - lo <= JUNCTION_ATOL_PA) break;
+        z = (lo * g_hi - hi * g_lo) / (g_hi - g_lo);
+        if (!(lo < z && z < hi)) z = 0.5 * (lo + hi);
+        double gz = junction_net(z, n, p, tab, hose, p_s, a_in, a_ex, q);
+        if (gz == 0.0) return z;
+        if (gz > 0.0) { lo = z; g_lo = gz; if (side == 1) g_hi *= 0.5; side = 1; }
+        else { hi = z; g_hi = gz; if (side == -1) g_lo *= 0.5; side = -1; }
+    }
+    return z;
+}
+
+/* net flows into the n chambers; *pj: the junction pressure (warm start in, root out) */
 static void flows(int n, const double *p, const double *tab, double p_s, double f_p,
-                  double x_p, double x_pe, const prm_t *q, double *k) {
+                  double x_p, double x_pe, const prm_t *q, double *k, double *pj) {
     double pd = 0.0;
     for (int o = 0; o < n; o++) pd += p[o];
     pd /= n;
@@ -104,29 +157,37 @@ static void flows(int n, const double *p, const double *tab, double p_s, double 
     treadle(pd, p_s, f_p, x_p, x_pe, q, &x_pv, &x_ppe);
     double lift_in = bounded(x_pv, q->v[IX_LIN]);
     double lift_ex = lift_in > 0.0 ? 0.0 : bounded(x_ppe, q->v[IX_LEX]);
-    for (int o = 0; o < n; o++) {
-        const double *c = tab + (size_t)o * N_VC;
-        double a = 2.0 * M_PI * q->v[IX_LINE] * c[VC_SCALE];
-        k[o] = nozzle(p[o], p_s, q->v[IX_TO], a * q->v[IX_RPV] * lift_in, q)
-             + nozzle(p[o], q->v[IX_PATM], q->v[IX_TATM], a * q->v[IX_RPP] * lift_ex, q)
-             + nozzle(p[o], q->v[IX_PATM], q->v[IX_TATM], c[VC_LEAK], q);
-    }
-    /* the outputs equalise through their lines in series */
-    double full = 2.0 * M_PI * q->v[IX_LINE] * q->v[IX_RPV] * q->v[IX_LIN];
-    for (int i = 0; i < n; i++) {
-        double ai = full * tab[(size_t)i * N_VC + VC_SCALE];
-        for (int j = i + 1; j < n; j++) {
-            double aj = full * tab[(size_t)j * N_VC + VC_SCALE];
-            double m = nozzle(p[i], p[j], q->v[IX_TO], ai * aj / sqrt(ai * ai + aj * aj), q);
-            k[i] += m;
-            k[j] -= m;
+    if (n == 1) {
+        /* one output: the bench's lumped seat + line orifice */
+        double a = 2.0 * M_PI * q->v[IX_LINE] * tab[VC_SCALE];
+        k[0] = nozzle(p[0], p_s, q->v[IX_TO], a * q->v[IX_RPV] * lift_in, q)
+             + nozzle(p[0], q->v[IX_PATM], q->v[IX_TATM], a * q->v[IX_RPP] * lift_ex, q);
+        *pj = p[0];
+    } else {
+        /* several: the bare seat into a massless junction, a hose to each chamber */
+        double a_in = 2.0 * M_PI * q->v[IX_RPV] * lift_in;
+        double a_ex = 2.0 * M_PI * q->v[IX_RPP] * lift_ex;
+        double hose = 2.0 * M_PI * q->v[IX_LINE] * q->v[IX_RPV] * q->v[IX_LIN];
+        double x = junction(n, p, tab, hose, p_s, a_in, a_ex, q, *pj);
+        *pj = x;
+        double total = 0.0, a_sum = 0.0;
+        for (int o = 0; o < n; o++) {
+            double s = tab[(size_t)o * N_VC + VC_SCALE];
+            k[o] = nozzle(p[o], x, q->v[IX_TO], hose * s, q);
+            total += k[o];
+            a_sum += s;
         }
+        if (!(lift_in > 0.0) && !(lift_ex > 0.0))
+            for (int o = 0; o < n; o++) k[o] -= total * tab[(size_t)o * N_VC + VC_SCALE] / a_sum;
     }
+    for (int o = 0; o < n; o++)
+        k[o] += nozzle(p[o], q->v[IX_PATM], q->v[IX_TATM], tab[(size_t)o * N_VC + VC_LEAK], q);
 }
 
 /*
  * Advance n chambers by n_steps RK4 steps of dt with the inputs held. p[n] pressures [Pa abs]
- * in/out, state[0] the x_pe reference [m] in/out. kprm: the Python kernel's parameter vector,
+ * in/out, state[0] the x_pe reference [m], state[1] the junction pressure [Pa abs] (warm start)
+ * in/out. kprm: the Python kernel's parameter vector,
  * ix[N_IX]: its slots; vp: the vehicle volume table (n rows of vstride), vc[N_VC]: its columns.
  * Returns 0, or -1 when out of memory.
  */
@@ -169,7 +230,7 @@ int rk4_run(int n, double *p, double *state, const double *kprm, const long *ix,
                 ps[o] = stage == 0 ? p0[o]
                         : clampd(p_from_mu(mu0[o] + h * sc[o] * k[o], tab + (size_t)o * N_VC,
                                            g), lo[o], hi[o]);
-            flows(n, ps, tab, p_s, f_p, x_p, x_pe, &q, k);
+            flows(n, ps, tab, p_s, f_p, x_p, x_pe, &q, k, &state[1]);
             for (int o = 0; o < n; o++) acc[o] += wt * k[o];
         }
         for (int o = 0; o < n; o++)
