@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from airbrake_diag.bounds import CAN_EFF_MASK, CAN_MAX_DLEN, T_MAX_NS, Rejects
+from airbrake_diag.bounds import CAN_EFF_MASK, CAN_MAX_DLEN, CAN_SFF_MASK, T_MAX_NS, Rejects
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.errors import ConfigError, LogFormatError
 from airbrake_diag.io import mcap_log
@@ -170,8 +170,10 @@ def replay_frames(frames: Iterable[RawFrame], pipeline: Pipeline, log: McapLog |
     wall0 = clock()
     for frame in frames:
         t = frame.t_ns
-        if not (0 <= t <= T_MAX_NS and len(frame.data) <= CAN_MAX_DLEN
-                and 0 <= frame.arbitration_id <= CAN_EFF_MASK and type(t) is int) and \
+        a = frame.arbitration_id
+        if not (0 <= t <= T_MAX_NS and len(frame.data) <= CAN_MAX_DLEN and type(t) is int
+                and 0 <= a <= (CAN_EFF_MASK if frame.is_extended or frame.is_error
+                               else CAN_SFF_MASK)) and \
                 not rejects.check(frame, f"frame {n + 1}"):
             continue
         if pacer is not None:
