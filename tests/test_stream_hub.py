@@ -410,4 +410,6 @@ def test_the_diagnostics_application_report_goes_out_with_its_evidence(hub):
     assert msg["type"] == "application" and msg["t_s"] == 20.0
     assert msg["evidence"] == {"stroke_mm": 55.2, "stroke_sigma_mm": 1.1,
                                "stroke_limit_mm": 50.8, "flow_scale": 0.97, "flow_sigma": 0.02,
-                               "leak_psi_min": 0.4, "leak_sigma_psi_min": 0.3}
+                               "leak_psi_min": 0.4, "leak_sigma_psi_min": 0.3,
+                               "fit_stroke_mm": None, "fit_rms_kpa": None,
+                               "fit_accepted": None, "leak_observed_psi_min": None}

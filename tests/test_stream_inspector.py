@@ -50,7 +50,12 @@ def test_the_page_is_served_at_root_with_the_vehicle_and_self_contained():
     cfg = embedded_config(page)
     assert cfg["vehicle"] == vehicle.name and cfg["stream_path"] == "/stream"
     assert cfg["chambers"] == [{"id": "front_left", "circuit": "primary", "type": "20",
-                                "long_stroke": False, "stroke_limit_mm": 44.45}]
+                                "long_stroke": False, "stroke_limit_mm": 44.45,
+                                "source_address": 0x21, "axle": 1, "side": "left",
+                                "unit": "tractor", "position": "axle 1 left"}]
+    # the bench config takes Table I as its baseline: the page says so
+    assert cfg["baseline"]["status"] == "commissioned"
+    assert cfg["baseline"]["origin"].startswith("Table I")
     assert (cfg["apply_limit_s"], cfg["release_limit_s"]) == (0.45, 0.55)
     assert cfg["cvsa"]["oos_fraction"] == 0.2
     assert abs(cfg["cvsa"]["defective_margin_mm"] - 6.35) < 1e-9

@@ -212,5 +212,7 @@ def test_application_report_evidence():
     assert value["evidence"] == {"stroke_mm": 55.0, "stroke_sigma_mm": 1.2,
                                  "stroke_limit_mm": 50.8, "flow_scale": 0.97,
                                  "flow_sigma": 0.02, "leak_psi_min": None,
-                                 "leak_sigma_psi_min": None}
+                                 "leak_sigma_psi_min": None, "fit_stroke_mm": None,
+                                 "fit_rms_kpa": None, "fit_accepted": None,
+                                 "leak_observed_psi_min": None}
     assert roundtrip(application_message(application()))["evidence"] is None

@@ -66,13 +66,19 @@ from airbrake_diag.diagnostics.applications import Application, TimingCriteria
 from airbrake_diag.diagnostics.estimator import Estimate
 from airbrake_diag.diagnostics.faults import FaultEdge
 from airbrake_diag.errors import ConfigError
-from airbrake_diag.records import ChamberEstimate
-from airbrake_diag.stream.inspector import PAGE_PATHS, inspector_config, inspector_page
+from airbrake_diag.records import ChamberEstimate, HealthEvent
+from airbrake_diag.stream.inspector import (
+    PAGE_PATHS,
+    baseline_description,
+    inspector_config,
+    inspector_page,
+)
 from airbrake_diag.stream.messages import (
     DEFAULT_SAMPLE_RATE_HZ,
     KINDS,
     MAX_CLIENT_MESSAGE_BYTES,
     STREAM_PATH,
+    ChamberStatusTracker,
     ClientMessageError,
     SampleDecimator,
     StreamError,
@@ -113,6 +119,8 @@ WARNING_PERIOD_S = 5.0
 PUMP_BATCH = 32
 
 _FAULT, _APPLICATION, _SAMPLE = "fault", "application", "sample"
+#: ``status`` messages; ingress items: a chamber's first sample, an unconfigured source.
+_STATUS, _HEARD, _UNCONFIGURED = "status", "heard", "unconfigured"
 #: The queue marker of a pending hello (rendered when sent, so it says the latest kinds).
 _HELLO = object()
 
@@ -232,6 +240,12 @@ class StreamHub:
         if inspector:
             self._page = inspector_page(inspector_config(
                 vehicle, self.chambers, timing=timing or TimingCriteria())).encode("utf-8")
+        #: Which baseline the diagnostics judge against (hello.baseline), None: not known.
+        self._baseline = baseline_description(vehicle) if vehicle is not None else None
+        addresses = {c.id: c.source_address for c in vehicle.chambers} if vehicle else {}
+        # every configured chamber's state (hello.status, status messages): stream thread
+        self._status = ChamberStatusTracker([(c, addresses.get(c)) for c in self.chambers])
+        self._heard: set[str] = set()  # chambers whose first sample was queued: publisher
         self.sample_rate_hz = float(sample_rate_hz)
         self.client_queue = client_queue
         self.client_queue_bytes = client_queue_bytes
@@ -335,6 +349,9 @@ class StreamHub:
         """
         kind = type(record)
         if kind is ChamberEstimate:
+            if record.chamber_id not in self._heard:  # its first sample: its status changes
+                self._heard.add(record.chamber_id)
+                self._enqueue((_HEARD, record.chamber_id, record.t_ns))
             if not self._n_clients or not self._decimator.due(record.chamber_id, record.t_ns):
                 return False
             item = (_SAMPLE, record, self._estimates.pop(record.chamber_id, None))
@@ -347,8 +364,13 @@ class StreamHub:
             return True
         elif type(getattr(record, "application", None)) is Application:
             item = (_APPLICATION, record.application, record)  # an application report
+        elif kind is HealthEvent and record.kind == "unconfigured_source":
+            item = (_UNCONFIGURED, record, None)
         else:
             return False
+        return self._enqueue(item)
+
+    def _enqueue(self, item: tuple[str, Any, Any]) -> bool:
         loop = self._loop
         if loop is None:
             return False
@@ -358,7 +380,8 @@ class StreamHub:
                                   f"{self._ingress_drops} records dropped so far")
             return False
         self._ingress.append(item)
-        self._published[item[0]] += 1
+        if item[0] in self._published:
+            self._published[item[0]] += 1
         if not self._wake_pending:
             self._wake_pending = True
             try:
@@ -458,6 +481,13 @@ class StreamHub:
                     await asyncio.sleep(0)  # let the senders run
 
     def _dispatch(self, kind: str, record: Any, extra: Any) -> None:
+        if kind is _HEARD:
+            self._status_changed(self._status.on_heard(record, extra))
+            return
+        if kind is _UNCONFIGURED:
+            self._status_changed(self._status.on_unconfigured(record.source, record.detail,
+                                                              record.t_ns))
+            return
         try:
             if kind is _SAMPLE:
                 message = sample_message(record, extra)
@@ -478,6 +508,16 @@ class StreamHub:
             return
         if self._clients:
             self._fan_out(kind, text)
+        if kind is _FAULT:
+            self._status_changed(self._status.on_fault(message))
+        elif kind is _APPLICATION:
+            self._status_changed(self._status.on_application(message))
+
+    def _status_changed(self, changed: bool) -> None:
+        """A chamber's state (or the unconfigured sources) changed: a ``status`` message to
+        the clients that subscribed to it."""
+        if changed and self._clients:
+            self._fan_out(_STATUS, encode(self._status.message()))
 
     def _fan_out(self, kind: str, text: str) -> None:
         now = time.monotonic()
@@ -564,7 +604,8 @@ class StreamHub:
 
     def _hello(self, client: _Client) -> str:
         return encode(hello_message(self._server_name, self.chambers, self.sample_rate_hz,
-                                    client.kinds, list(self._active.values())))
+                                    client.kinds, list(self._active.values()),
+                                    baseline=self._baseline, status=self._status.body()))
 
     async def _handle(self, ws: ServerConnection) -> None:
         client = _Client(ws, self.client_queue, self.client_queue_bytes,

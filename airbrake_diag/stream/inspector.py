@@ -2,8 +2,9 @@
 
 ``inspector.html`` beside this module is one static page (styles and script inline, nothing
 fetched from elsewhere). The hub answers ``GET /`` with it, the vehicle's configuration
-(chambers with their type and readjustment limit, the FMVSS 121 limits, the CVSA rule's
-numbers) filled into its JSON block; the page then opens the WebSocket on the same host and
+(chambers with their type, readjustment limit, source address and wheel position, the
+baseline the diagnostics judge against, the FMVSS 121 limits, the CVSA rule's numbers) filled
+into its JSON block; the page then opens the WebSocket on the same host and
 port (``/stream``, passing the ``?token=`` of its own URL).
 """
 
@@ -38,15 +39,30 @@ def inspector_config(vehicle: VehicleConfig | None = None, chambers: Sequence[st
     release limits [s]; the CVSA rule's numbers."""
     if vehicle is not None:
         rows = [{"id": c.id, "circuit": c.circuit, "type": c.type,
-                 "long_stroke": bool(c.long_stroke), "stroke_limit_mm": float(c.stroke_limit_mm)}
+                 "long_stroke": bool(c.long_stroke), "stroke_limit_mm": float(c.stroke_limit_mm),
+                 "source_address": int(c.source_address), "axle": c.axle, "side": c.side,
+                 "unit": c.unit, "position": c.position}
                 for c in vehicle.chambers]
         name = vehicle.name
     else:
         rows = [{"id": str(c)} for c in chambers]
         name = ""
     return {"vehicle": name, "stream_path": STREAM_PATH, "chambers": rows,
+            "baseline": baseline_description(vehicle) if vehicle is not None else None,
             "apply_limit_s": timing.apply_limit_s, "release_limit_s": timing.release_limit_s,
             "kpa_per_psi": PSI_PA / KPA_PA, "cvsa": asdict(cvsa)}
+
+
+def baseline_description(vehicle: VehicleConfig) -> dict[str, Any]:
+    """Which baseline ``Diagnostics(vehicle)`` judges against, as its summaries say it
+    (``Baseline.describe()``, or the ``uncommissioned`` note when it runs on Table I alone;
+    ``baseline = "table1"`` in the config is Table I taken as a commissioned baseline)."""
+    from airbrake_diag.diagnostics.baseline import TABLE1, table1_baseline, uncommissioned
+
+    baseline = vehicle.baseline
+    if baseline is None and getattr(vehicle, "baseline_path", None) == TABLE1:
+        baseline = table1_baseline(vehicle)
+    return baseline.describe() if baseline is not None else uncommissioned()
 
 
 def _script_json(value: Any) -> str:

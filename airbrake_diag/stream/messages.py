@@ -16,6 +16,7 @@ import ipaddress
 import json
 import math
 from importlib import resources
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from airbrake_diag.errors import AirbrakeDiagError
@@ -26,12 +27,19 @@ if TYPE_CHECKING:  # the estimator pulls in filterpy and numba (~1.5 s): the cli
     from airbrake_diag.diagnostics.faults import FaultEdge
     from airbrake_diag.records import ChamberEstimate
 
-#: Version of the message schema, in every message.
+#: Version of the message schema, in every message (bumped on any incompatible change).
 STREAM_VERSION = 1
+#: Minor version, in ``hello`` (bumped when optional fields or kinds are added): 1 added the
+#: baseline, the per-chamber status and the ``status`` kind.
+STREAM_MINOR_VERSION = 1
 #: The URL path of the stream on the server.
 STREAM_PATH = "/stream"
-#: The kinds of event message a client can subscribe to.
+#: The kinds of event message a client gets when it does not subscribe.
 KINDS = ("fault", "application", "sample")
+#: Kinds a client only gets when it subscribes to them (minor version 1: ``status``).
+OPTIONAL_KINDS = ("status",)
+#: Everything a ``subscribe`` may name.
+SUBSCRIBABLE_KINDS = KINDS + OPTIONAL_KINDS
 #: Default decimated sample rate per chamber [Hz of frame time] (the issue asks >= 20 Hz).
 DEFAULT_SAMPLE_RATE_HZ = 25.0
 
@@ -95,7 +103,8 @@ def fault_message(edge: FaultEdge) -> dict[str, Any]:
 #: The evidence fields read from an application report (the diagnostics engine's
 #: ``ApplicationReport``: an ``application`` plus the chamber's estimates after it).
 EVIDENCE_FIELDS = ("stroke_mm", "stroke_sigma_mm", "stroke_limit_mm", "flow_scale",
-                   "flow_sigma", "leak_psi_min", "leak_sigma_psi_min")
+                   "flow_sigma", "leak_psi_min", "leak_sigma_psi_min", "fit_stroke_mm",
+                   "fit_rms_kpa", "leak_observed_psi_min")
 
 
 def application_message(app: Application, report: Any = None) -> dict[str, Any]:
@@ -105,8 +114,11 @@ def application_message(app: Application, report: Any = None) -> dict[str, Any]:
     null), or None: then ``evidence`` is null.
     """
     t_ns, t_s = _time(app.t_end_ns)
-    evidence = None if report is None else {
-        name: _num(getattr(report, name, None)) for name in EVIDENCE_FIELDS}
+    evidence = None
+    if report is not None:
+        evidence = {name: _num(getattr(report, name, None)) for name in EVIDENCE_FIELDS}
+        accepted = getattr(report, "fit_accepted", None)
+        evidence["fit_accepted"] = None if accepted is None else bool(accepted)
     return {"type": "application", "version": STREAM_VERSION, "t_ns": t_ns, "t_s": t_s,
             "chamber_id": str(app.chamber_id), "t_start_s": app.t_start_ns / _NS_PER_S,
             "t_release_s": None if app.t_release_ns is None else app.t_release_ns / _NS_PER_S,
@@ -144,11 +156,129 @@ def sample_message(ce: ChamberEstimate, est: Estimate | None = None) -> dict[str
 
 
 def hello_message(server: str, chambers: tuple[str, ...], sample_rate_hz: float,
-                  kinds: frozenset[str], active_faults: list[dict]) -> dict[str, Any]:
-    """The first message of a connection (and the answer to a ``subscribe``)."""
-    return {"type": "hello", "version": STREAM_VERSION, "server": server,
-            "chambers": list(chambers), "sample_rate_hz": float(sample_rate_hz),
-            "kinds": [k for k in KINDS if k in kinds], "active_faults": list(active_faults)}
+                  kinds: frozenset[str], active_faults: list[dict],
+                  baseline: dict | None = None, status: dict | None = None) -> dict[str, Any]:
+    """The first message of a connection (and the answer to a ``subscribe``).
+
+    ``baseline``: which baseline the diagnostics judge against (``Baseline.describe()`` or
+    the ``uncommissioned`` note), None when the server does not know; ``status``: the body
+    of the latest ``status`` message (:meth:`ChamberStatusTracker.body`), or None."""
+    return {"type": "hello", "version": STREAM_VERSION, "minor_version": STREAM_MINOR_VERSION,
+            "server": server, "chambers": list(chambers),
+            "sample_rate_hz": float(sample_rate_hz),
+            "kinds": [k for k in SUBSCRIBABLE_KINDS if k in kinds],
+            "active_faults": list(active_faults), "baseline": baseline, "status": status}
+
+
+#: Chamber states of the ``status`` message, as ``Diagnostics.estimates()`` names them.
+CHAMBER_STATES = ("ok", "warning", "fault", "not_assessed", "silent")
+#: Faults that mean the chamber's sensor is not heard (the chamber is "silent").
+SILENCE_CODES = frozenset({"SENSOR_MISSING", "SENSOR_STALE"})
+
+
+class ChamberStatusTracker:
+    """Every configured chamber's state from what the stream carries. Pure.
+
+    The same rule as ``Diagnostics.estimates()``: "silent" (never heard, or SENSOR_MISSING /
+    SENSOR_STALE active), "fault" (a red fault active), "warning" (an amber one),
+    "not_assessed" (heard, but no application gave accepted stroke/flow or leak evidence),
+    "ok". ``chambers``: (id, J1939 source address or None) of every configured chamber;
+    chambers first named by a record are added. Each ``on_*`` method returns whether the
+    status of some chamber (or the list of unconfigured sources) changed.
+    """
+
+    def __init__(self, chambers: Sequence[tuple[str, int | None]] = ()) -> None:
+        self._order: list[str] = []
+        self._sa: dict[str, int | None] = {}
+        self._heard: set[str] = set()
+        self._assessed: set[str] = set()
+        self._faults: dict[str, dict[str, str]] = {}     # chamber -> code -> severity
+        self._unconfigured: dict[str, str] = {}          # "0x31" -> text
+        self.t_ns: int | None = None
+        for cid, sa in chambers:
+            self._add(str(cid), sa)
+
+    def _add(self, cid: str, sa: int | None = None) -> None:
+        if cid not in self._sa:
+            self._order.append(cid)
+            self._sa[cid] = sa
+            self._faults[cid] = {}
+
+    def _changed(self, before: dict[str, str], t_ns: int) -> bool:
+        self.t_ns = int(t_ns)
+        return before != self.states()
+
+    def state(self, cid: str) -> str:
+        """The state of one chamber (see the class docstring)."""
+        faults = self._faults.get(cid, {})
+        if cid not in self._heard or SILENCE_CODES & faults.keys():
+            return "silent"
+        if "red" in faults.values():
+            return "fault"
+        if faults:
+            return "warning"
+        return "ok" if cid in self._assessed else "not_assessed"
+
+    def states(self) -> dict[str, str]:
+        return {cid: self.state(cid) for cid in self._order}
+
+    def on_heard(self, chamber_id: str, t_ns: int) -> bool:
+        """The chamber's first sample (its sensor is heard)."""
+        before = self.states()
+        self._add(str(chamber_id))
+        self._heard.add(str(chamber_id))
+        return self._changed(before, t_ns)
+
+    def on_fault(self, message: dict[str, Any]) -> bool:
+        """A ``fault`` message (:func:`fault_message`); vehicle-wide faults change no chamber."""
+        cid = message.get("chamber_id")
+        if cid is None:
+            return False
+        before = self.states()
+        self._add(cid)
+        if message["edge"] == "raised":
+            self._faults[cid][message["code"]] = message["severity"]
+        else:
+            self._faults[cid].pop(message["code"], None)
+        return self._changed(before, message["t_ns"])
+
+    def on_application(self, message: dict[str, Any]) -> bool:
+        """An ``application`` message: accepted stroke/flow or leak evidence assesses it."""
+        before = self.states()
+        cid = message["chamber_id"]
+        self._add(cid)
+        ev = message.get("evidence") or {}
+        if ev.get("fit_accepted") is True or ev.get("leak_observed_psi_min") is not None:
+            self._assessed.add(cid)
+        return self._changed(before, message["t_ns"])
+
+    def on_unconfigured(self, source: str, text: str, t_ns: int) -> bool:
+        """Our messages from a source address the vehicle config does not name."""
+        if source in self._unconfigured:
+            return False
+        self._unconfigured[source] = str(text)
+        self.t_ns = int(t_ns)
+        return True
+
+    def body(self) -> dict[str, Any]:
+        """The ``status`` object: per chamber its state, active fault codes, whether it was
+        heard and assessed, and its source address; the unconfigured sources heard."""
+        chambers = {}
+        for cid in self._order:
+            sa = self._sa[cid]
+            chambers[cid] = {"status": self.state(cid),
+                             "active_faults": sorted(self._faults[cid]),
+                             "heard": cid in self._heard, "assessed": cid in self._assessed,
+                             "source_address": sa}
+        return {"chambers": chambers,
+                "unconfigured_sources": [{"source": k, "text": v}
+                                         for k, v in self._unconfigured.items()]}
+
+    def message(self) -> dict[str, Any]:
+        """A ``status`` message at the latest change (frame clock)."""
+        t_ns, t_s = _time(self.t_ns or 0)
+        return {"type": "status", "version": STREAM_VERSION, "t_ns": t_ns, "t_s": t_s,
+                **self.body()}
 
 
 def dropped_message(count: int) -> dict[str, Any]:
@@ -200,7 +330,7 @@ def parse_client_message(message: str | bytes) -> frozenset[str]:
     """The kinds a ``subscribe`` message asks for, or :class:`ClientMessageError`.
 
     The one message a client may send: ``{"type": "subscribe", "kinds": [...]}`` with a
-    non-empty subset of :data:`KINDS` (``version`` optional, and then 1). Binary frames are
+    non-empty subset of :data:`SUBSCRIBABLE_KINDS` (``version`` optional, and then 1). Binary frames are
     refused with close code 1003 (unsupported data); anything else with 1008 (policy
     violation).
     """
@@ -219,8 +349,9 @@ def parse_client_message(message: str | bytes) -> frozenset[str]:
         raise ClientMessageError(1008, f"this server speaks version {STREAM_VERSION}")
     kinds = data.get("kinds")
     if (not isinstance(kinds, list) or not kinds
-            or not all(isinstance(k, str) and k in KINDS for k in kinds)):
-        raise ClientMessageError(1008, f"kinds must be a non-empty list of {list(KINDS)}")
+            or not all(isinstance(k, str) and k in SUBSCRIBABLE_KINDS for k in kinds)):
+        raise ClientMessageError(1008, f"kinds must be a non-empty list of "
+                                       f"{list(SUBSCRIBABLE_KINDS)}")
     return frozenset(kinds)
 
 
