@@ -17,6 +17,7 @@ from airbrake_diag.errors import ConfigError
 from airbrake_diag.model import BrakeModel, Faults
 from airbrake_diag.model.vehicle_model import (
     ChamberFaults,
+    ChamberSpec,
     VehicleModel,
     chamber_model_params,
     load_topology,
@@ -372,3 +373,62 @@ def test_the_c_reference_integrates_the_same_step(tmp_path):
     pc_off = case.run_c(dll)
     case.model._prm[kernel.C_D] /= 0.99
     assert np.max(np.abs(pk - pc_off)) > 100.0
+
+
+# ------------------------------------------------------------------ other topologies
+def test_a_relay_without_reservoir_a_secondary_pilot_and_a_low_supply():
+    """Variants the shipped vehicles do not use: a relay fed straight from the supply input
+    (reservoir_volume_m3 = 0) reaches the supply; a relay piloted by the secondary delivery
+    holds the follower's pressure; at an 80 psig supply nothing exceeds 80 psig."""
+    from dataclasses import replace
+    topo = relay_topology(delay_s=0.017, reservoir=0.0)
+    inputs = hold_series(topo, 120.0 * PSI_PA)  # more than the supply: a full application
+    m = VehicleModel(topo, supply_pa=inputs.supply_pa[0])
+    r = m.run_series(inputs.t_s, inputs.pedal_force_n, inputs.plunger_m, inputs.supply_pa)
+    assert inputs.supply_pa[0] - r.chamber_pa[-1, 0] < 3.0 * KPA
+    sec = relay_topology(delay_s=0.0)
+    sec = replace(sec, relays=(replace(sec.relays[0], pilot="secondary"),))
+    with pytest.raises(ConfigError, match="nothing on the treadle's primary delivery"):
+        VehicleModel(sec)
+    front = ChamberSpec(id="front", type=20, long_stroke=False, axle=1, side="left",
+                        unit="tractor", feed="treadle", circuit="primary", hose_volume_m3=0.0)
+    sec = replace(sec, chambers=(front,) + sec.chambers)
+    held = hold_series(sec, 60.0 * PSI_PA)
+    r2 = VehicleModel(sec, supply_pa=held.supply_pa[0]).run_series(
+        held.t_s, held.pedal_force_n, held.plunger_m, held.supply_pa)
+    assert r2.valve_names == ("treadle_primary", "treadle_secondary", "relay:r")
+    # the secondary delivery (the relay's control line) follows the primary 4 psi lower
+    line_psig = (r2.control_line_pa[-1, 0] - sec.model.flow.p_atm_pa) / PSI_PA
+    front_psig = (r2.chamber_pa[-1, 0] - sec.model.flow.p_atm_pa) / PSI_PA
+    assert 59.0 < front_psig < 61.0
+    assert 3.0 < front_psig - line_psig < 5.0
+    assert abs(r2.chamber_pa[-1, 1] - r2.control_line_pa[-1, 0]) < 3.0 * KPA
+    trailer = load_topology(CONFIGS / "vehicle_tractor_trailer.toml")
+    low = build_scenario("snap_100", trailer.model, rate_hz=1000.0)
+    cap = trailer.model.flow.p_atm_pa + 80.0 * PSI_PA
+    low = InputSeries(low.t_s, low.pedal_force_n, low.plunger_m, np.minimum(low.supply_pa, cap))
+    r3 = VehicleModel(trailer, supply_pa=cap).run_series(low.t_s, low.pedal_force_n,
+                                                         low.plunger_m, low.supply_pa)
+    assert r3.chamber_pa.max() <= cap + 1.0
+    # the steer chambers get the supply less the secondary's 4 psi offset
+    assert r3.chamber_pa.max() > cap - 5.0 * PSI_PA
+
+
+def test_chambers_sharing_the_treadle_delivery_fill_alike_and_advance_to_lands_on_time():
+    """Two identical chambers on the treadle (a junction) stay equal; advancing frame by frame
+    with odd time steps gives the compiled run_series result."""
+    data = {"vehicle": {"name": "two", "model_config": "table1.toml"},
+            "chambers": [{"id": "a", "type": "16"}, {"id": "b", "type": "16"}]}
+    topo = topology_from_mapping(data, "<two>", CONFIGS)
+    inputs = build_scenario("snap_100", topo.model, rate_hz=1000.0)
+    r = VehicleModel(topo, supply_pa=inputs.supply_pa[0]).run_series(
+        inputs.t_s, inputs.pedal_force_n, inputs.plunger_m, inputs.supply_pa)
+    assert np.max(np.abs(r.chamber_pa[:, 0] - r.chamber_pa[:, 1])) < 1.0
+    assert (r.chamber_pa[:, 0].max() - topo.model.flow.p_atm_pa) / PSI_PA > 95.0
+    m = VehicleModel(topo, supply_pa=inputs.supply_pa[0])
+    for i in range(1, len(inputs)):
+        m.set_inputs(inputs.pedal_force_n[i - 1], inputs.plunger_m[i - 1], inputs.supply_pa[i - 1])
+        m.advance_to(inputs.t_s[i - 1] + 0.00037)  # a short remainder step inside each frame
+        m.advance_to(inputs.t_s[i])
+        if i in (150, 400, 1600):
+            assert abs(m.chamber_pa("a") - r.chamber_pa[i, 0]) < 0.1 * KPA

@@ -414,6 +414,9 @@ class VehicleModel:
         prm[kernel.FLOW_SCALE] = 1.0
         self._prm = prm
         prim, sec, per_relay = _outputs(topology)
+        if not prim:
+            raise ConfigError(f"{topology.source}: nothing on the treadle's primary delivery "
+                              "(its (4.15) balance needs a delivery volume)")
         n_ch = len(topology.chambers)
         n_rel = len(topology.relays)
         self.chamber_ids = tuple(c.id for c in topology.chambers)
