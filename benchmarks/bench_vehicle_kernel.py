@@ -199,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="RK4 steps per timed run (default 5000 = 0.5 s of a snap application)")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs per figure (median)")
     ap.add_argument("--cpu", type=int, default=None, help="core to pin to (default: idlest)")
+    ap.add_argument("--no-vehicles", action="store_true",
+                    help="skip the shipped-vehicle table (the kernel-vs-C table only)")
     args = ap.parse_args(argv)
     counts = [int(x) for x in args.chambers.split(",") if x.strip()]
     core, before = pin_to_one_core(args.cpu)
@@ -231,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{tk / base:6.2f}")
             print(f"worst kernel/C ratio {worst:.2f} (target <= {TARGET_RATIO:g}): "
                   f"{'met' if worst <= TARGET_RATIO else 'MISSED'}")
+        if args.no_vehicles:
+            return 0
         print()
         print(" vehicle                      | chambers | relays | run_series ns/ch-step | "
               "RTF | lockstep@1kHz ns/ch-step | RTF")

@@ -432,3 +432,23 @@ def test_chambers_sharing_the_treadle_delivery_fill_alike_and_advance_to_lands_o
         m.advance_to(inputs.t_s[i])
         if i in (150, 400, 1600):
             assert abs(m.chamber_pa("a") - r.chamber_pa[i, 0]) < 0.1 * KPA
+
+
+def test_the_kernel_benchmark_runs_and_prints_its_table(capsys):
+    """benchmarks/bench_vehicle_kernel.py end to end on a short case: the C reference builds,
+    both integrators run, the table has a row per chamber count with matching end states
+    (figures are printed, not asserted: no timing in tests)."""
+    if shutil.which("cc") is None:
+        pytest.skip("no C compiler")
+    spec = importlib.util.spec_from_file_location(
+        "bench_vehicle_kernel", ROOT / "benchmarks" / "bench_vehicle_kernel.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main(["--chambers", "1,4", "--steps", "300", "--repeats", "1",
+                       "--no-vehicles"]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split("|") for line in out.splitlines()
+            if line.strip()[:2] in ("1 ", "4 ") and line.count("|") == 5]
+    assert [int(r[0]) for r in rows] == [1, 4]
+    assert all(float(r[4]) < 1.0 for r in rows)  # kernel and C end states agree [Pa]
+    assert "worst kernel/C ratio" in out
