@@ -43,15 +43,15 @@ from airbrake_diag.records import RawFrame
 ROOT = Path(__file__).resolve().parents[1]
 BASE_EXAMPLES = int(os.environ.get("AIRBRAKE_FUZZ_EXAMPLES", "25"))
 #: Examples per target = BASE_EXAMPLES * weight (cheap targets get more).
-WEIGHTS = {"candump_line": 25, "candump_block": 3, "mcap_reader": 1, "replay_frames": 1,
-           "codec_pipeline": 10, "csv_reader": 3, "client_message": 25, "vehicle_config": 1}
+WEIGHTS = {"candump_line": 40, "candump_block": 3, "mcap_reader": 0.5, "replay_frames": 1,
+           "codec_pipeline": 12, "csv_reader": 4, "client_message": 40, "vehicle_config": 1}
 #: Per target: inputs tried, faults survived (an input refused with the documented error or
 #: counted as rejected), valid frames given and lost.
 COUNTS: dict[str, Counter] = {k: Counter() for k in WEIGHTS}
 
 
 def fuzz(target: str):
-    return settings(max_examples=max(1, BASE_EXAMPLES * WEIGHTS[target]), deadline=None,
+    return settings(max_examples=max(1, int(BASE_EXAMPLES * WEIGHTS[target])), deadline=None,
                     database=None, derandomize=os.environ.get("CI") == "true",
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                            HealthCheck.filter_too_much])

@@ -82,6 +82,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help, --version, usage errors: argparse already printed
         return exc.code if isinstance(exc.code, int) else EXIT_ERROR
     where = f"{PROG} {args.command}"
+    saved = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = EscapingStream(sys.stdout), EscapingStream(sys.stderr)
+    try:
+        return _run(args, where)
+    finally:
+        sys.stdout, sys.stderr = saved
+
+
+def _run(args: argparse.Namespace, where: str) -> int:
+    """``args.func(args)`` with the one error path of the module docstring."""
     try:
         return int(args.func(args) or 0)
     except OutputError as exc:
@@ -113,13 +123,35 @@ def _one_line(message: str) -> str:
     return escape_controls(" ".join(message.split()))
 
 
+#: C0 controls but tab, newline and carriage return (the progress bar's), DEL and C1: what
+#: could move the cursor, recolour or retitle a terminal (ESC [ ..., OSC, CSI 0x9B, BEL).
+_CONTROLS = {c: f"\\x{c:02x}" for c in (*range(0x00, 0x20), *range(0x7F, 0xA0))
+             if c not in (0x09, 0x0A, 0x0D)}
+
+
 def escape_controls(text: str) -> str:
-    """``text`` with C0 and C1 control characters (ESC, CSI, BEL, ...) as ``\\xNN`` escapes."""
-    if text.isprintable():
-        return text
-    return "".join(c if c.isprintable() or c == " " else
-                   (f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}")
-                   for c in text)
+    """``text`` with C0 and C1 control characters (ESC, CSI, BEL, ...) as ``\\xNN`` escapes
+    (tab, newline and carriage return are kept)."""
+    return text.translate(_CONTROLS)
+
+
+class EscapingStream:
+    """A text stream that writes through to ``inner`` with :func:`escape_controls` applied:
+    a vehicle name, chamber id or channel from a config file, or a file name, cannot put
+    terminal escape codes on stdout or stderr, whichever line prints it."""
+
+    def __init__(self, inner) -> None:
+        self._inner = inner
+
+    def write(self, text: str) -> int:
+        return self._inner.write(text.translate(_CONTROLS))
+
+    def writelines(self, lines) -> None:
+        for line in lines:
+            self.write(line)
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
 
 
 def _error_line(text: str) -> None:
