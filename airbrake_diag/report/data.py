@@ -5,7 +5,14 @@
 ``/diag/applications``, ``/diag/faults``; other topics only set the log's start), its metadata
 and the vehicle it was recorded with, and returns an :class:`InspectionReport`: the vehicle
 and its chambers, the applications with FMVSS 121 timing and stroke evidence, the fault
-timeline, the measured-against-model traces and the CVSA out-of-service projection.
+timeline, the measured-against-model traces, every configured chamber's state (ok, warning,
+fault, not assessed, silent) with its estimates and wheel position, the baseline the
+diagnostics judged against, the sources that send our messages but are not configured, and
+the CVSA out-of-service projection.
+
+The chamber states and the baseline come from the diagnostics summary when the report ran
+the diagnostics itself (``summary``); from a log that has its own diagnostics topics they are
+derived from the log with the engine's rule (:func:`chamber_state`).
 
 Times in the report [s] are from the log's first message; pressures kPa gauge (psig
 alongside where shown); strokes [mm].
@@ -45,8 +52,9 @@ DEFAULT_TIMING = TimingCriteria()
 
 @dataclass(frozen=True)
 class ChamberInfo:
-    """One configured chamber: J1939 source address, circuit, type, stroke kind and its
-    readjustment limit [mm]."""
+    """One configured chamber: J1939 source address, circuit, type, stroke kind, its
+    readjustment limit [mm] and its wheel position (``axle`` 1.. from the front of the towing
+    unit, ``side`` "left"/"right", None without one; ``unit`` "tractor"/"trailer")."""
 
     id: str
     source_address: int
@@ -54,6 +62,54 @@ class ChamberInfo:
     type: str
     long_stroke: bool
     stroke_limit_mm: float
+    axle: int | None = None
+    side: str | None = None
+    unit: str = "tractor"
+
+    @property
+    def position(self) -> str:
+        """``"axle 2 left"``, or ``"no wheel position"``."""
+        if self.axle is None or self.side is None:
+            return "no wheel position"
+        return f"axle {self.axle} {self.side}"
+
+
+#: Chamber states, as ``Diagnostics.estimates()`` names them, best to worst for display.
+CHAMBER_STATES = ("ok", "not_assessed", "warning", "fault", "silent")
+#: Faults that mean a chamber's sensor is not heard.
+SILENCE_CODES = frozenset({"SENSOR_MISSING", "SENSOR_STALE"})
+
+
+def chamber_state(heard: bool, active: Mapping[str, str], assessed: bool) -> str:
+    """The engine's rule (``Diagnostics.estimates()``): "silent" (never heard, or
+    SENSOR_MISSING / SENSOR_STALE active), "fault" (a red fault active), "warning" (an amber
+    one), "not_assessed" (no accepted stroke/flow or leak evidence), else "ok". ``active``:
+    the chamber's active fault codes with their lamp."""
+    if not heard or SILENCE_CODES & set(active):
+        return "silent"
+    if "red" in active.values():
+        return "fault"
+    if active:
+        return "warning"
+    return "ok" if assessed else "not_assessed"
+
+
+@dataclass(frozen=True)
+class ChamberStatus:
+    """One configured chamber's state at the end of the log, with what the diagnostics know
+    of it: ``status`` (:data:`CHAMBER_STATES`), its active fault codes, frames heard,
+    applications and accepted stroke fits, and ``estimates`` (the diagnostics summary's
+    per-chamber fields: stroke_mm, flow_scale, leak_psi_min_at_90psi, spread,
+    baseline_differences, ...; from a log's own diagnostics topics, those of its latest
+    application)."""
+
+    chamber_id: str
+    status: str
+    active_faults: tuple[str, ...]
+    heard: bool
+    frames: int | None
+    applications: int
+    estimates: Mapping[str, object] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -76,6 +132,13 @@ class ApplicationRow:
     stroke_sigma_mm: float | None
     stroke_limit_mm: float | None
     fit_stroke_mm: float | None
+    fit_accepted: bool | None = None
+    leak_observed_psi_min: float | None = None
+    flow_scale: float | None = None
+    flow_sigma: float | None = None
+    leak_psi_min: float | None = None
+    leak_sigma_psi_min: float | None = None
+    fit_rms_kpa: float | None = None
 
     @property
     def peak_psig(self) -> float:
@@ -163,9 +226,33 @@ class InspectionReport:
     #: computed for this report.
     diagnostics_note: str | None = None
     notes: tuple[str, ...] = field(default=())
+    #: Which baseline the diagnostics judged against: ``{"status": "commissioned", "origin",
+    #: "created_at", ...}`` or ``{"status": "uncommissioned", "note"}``; None: not known.
+    baseline: Mapping[str, object] | None = None
+    #: Every configured chamber's state, in the vehicle's order.
+    chamber_status: tuple[ChamberStatus, ...] = ()
+    #: Sources sending our messages that the vehicle config does not name: ``text`` each.
+    unconfigured_sources: tuple[Mapping[str, object], ...] = ()
 
     def trace(self, chamber_id: str) -> ChamberTrace | None:
         return next((t for t in self.traces if t.chamber_id == chamber_id), None)
+
+    def status_of(self, chamber_id: str) -> ChamberStatus | None:
+        return next((c for c in self.chamber_status if c.chamber_id == chamber_id), None)
+
+    def info(self, chamber_id: str) -> ChamberInfo | None:
+        return next((c for c in self.chambers if c.id == chamber_id), None)
+
+    def cvsa_by_unit(self) -> dict[str, tuple[float, int, int]]:
+        """Each unit's share of the CVSA count: ``{unit: (defective, brakes, not
+        assessed)}``. The 20 % rule itself counts the whole vehicle or combination."""
+        units = {c.id: c.unit for c in self.chambers}
+        out: dict[str, tuple[float, int, int]] = {}
+        for c in self.cvsa.chambers:
+            u = units.get(c.chamber_id, "vehicle")
+            d, n, m = out.get(u, (0.0, 0, 0))
+            out[u] = (d + c.weight, n + 1, m + (c.state == "not assessed"))
+        return out
 
 
 def _json(m: LogMessage) -> dict:
@@ -204,7 +291,9 @@ def build_report(messages: Iterable[LogMessage], *, vehicle: VehicleConfig,
                  metadata: Mapping[str, Mapping[str, str]], source: str,
                  timing: TimingCriteria = DEFAULT_TIMING,
                  cvsa: CvsaCriteria = DEFAULT_CVSA,
-                 diagnostics_note: str | None = None) -> InspectionReport:
+                 diagnostics_note: str | None = None,
+                 summary: Mapping[str, object] | None = None,
+                 baseline: Mapping[str, object] | None = None) -> InspectionReport:
     """The report of one log.
 
     Parameters
@@ -219,6 +308,11 @@ def build_report(messages: Iterable[LogMessage], *, vehicle: VehicleConfig,
     timing : the FMVSS 121 limits shown beside the verdicts.
     diagnostics_note : set when the diagnostics were computed for this report rather than
         read from the log.
+    summary : the diagnostics summary of that computation (``baseline``, ``chambers`` and
+        ``unconfigured_sources``: :meth:`Diagnostics.summary`), or None: the chamber states
+        are derived from the log's messages.
+    baseline : which baseline the log was judged against when ``summary`` has none (the
+        shell reads it from the vehicle config and the log's metadata).
 
     Raises
     ------
@@ -267,7 +361,13 @@ def build_report(messages: Iterable[LogMessage], *, vehicle: VehicleConfig,
             complete=bool(d.get("complete", False)), stroke_mm=_f(d.get("stroke_mm")),
             stroke_sigma_mm=_f(d.get("stroke_sigma_mm")),
             stroke_limit_mm=_f(d.get("stroke_limit_mm")) or limits.get(cid),
-            fit_stroke_mm=_f(d.get("fit_stroke_mm"))))
+            fit_stroke_mm=_f(d.get("fit_stroke_mm")),
+            fit_accepted=(None if d.get("fit_accepted") is None else bool(d["fit_accepted"])),
+            leak_observed_psi_min=_f(d.get("leak_observed_psi_min")),
+            flow_scale=_f(d.get("flow_scale")), flow_sigma=_f(d.get("flow_sigma")),
+            leak_psi_min=_f(d.get("leak_psi_min")),
+            leak_sigma_psi_min=_f(d.get("leak_sigma_psi_min")),
+            fit_rms_kpa=_f(d.get("fit_rms_kpa"))))
 
     events, spans, open_spans = [], [], {}
     for t, d, m in edges_raw:
@@ -310,13 +410,59 @@ def build_report(messages: Iterable[LogMessage], *, vehicle: VehicleConfig,
     if unknown:
         notes.append(f"applications of chambers not in the vehicle config: {', '.join(unknown)}")
 
+    statuses = _chamber_statuses(vehicle, summary, spans, applications, series, edges_raw)
     info = {str(k): str(v) for k, v in metadata.get("airbrake-diag", {}).items()}
+    if summary is not None and isinstance(summary.get("baseline"), Mapping):
+        baseline = summary["baseline"]
+    unconfigured = tuple(u for u in (summary or {}).get("unconfigured_sources", ())
+                         if isinstance(u, Mapping))
     return InspectionReport(
         source=source, vehicle_name=vehicle.name or info.get("vehicle_name", ""),
         chambers=tuple(ChamberInfo(c.id, c.source_address, c.circuit, c.type, c.long_stroke,
-                                   c.stroke_limit_mm) for c in vehicle.chambers),
+                                   c.stroke_limit_mm, c.axle, c.side, c.unit)
+                       for c in vehicle.chambers),
         log_info=info, software_version=info.get("software_version", "unknown"),
         t0_ns=t0, duration_s=rel(t_last), applications=tuple(applications),
         fault_events=tuple(events), fault_spans=tuple(spans), traces=tuple(traces),
         cvsa=cvsa_verdict(brakes, cvsa), timing=timing, diagnostics_note=diagnostics_note,
-        notes=tuple(notes))
+        notes=tuple(notes), baseline=baseline, chamber_status=statuses,
+        unconfigured_sources=unconfigured)
+
+
+def _chamber_statuses(vehicle: VehicleConfig, summary, spans, applications, series,
+                      edges_raw) -> tuple[ChamberStatus, ...]:
+    """Every configured chamber's state: the summary's, or derived from the log."""
+    by_summary = (summary or {}).get("chambers")
+    out = []
+    for c in vehicle.chambers:
+        apps = [a for a in applications if a.chamber_id == c.id]
+        if isinstance(by_summary, Mapping) and isinstance(by_summary.get(c.id), Mapping):
+            d = by_summary[c.id]
+            out.append(ChamberStatus(
+                c.id, str(d.get("status", "not_assessed")),
+                tuple(str(x) for x in d.get("active_faults", ())),
+                heard=int(d.get("frames") or 0) > 0, frames=int(d.get("frames") or 0),
+                applications=int(d.get("applications", len(apps))), estimates=dict(d)))
+            continue
+        active = {s.code: s.severity for s in spans
+                  if s.chamber_id == c.id and s.cleared_s is None}
+        heard = bool(series.get(c.id))
+        # a log whose /diag/applications predate fit_accepted: a fit counts as evidence
+        assessed = any((a.fit_accepted if a.fit_accepted is not None
+                        else a.fit_stroke_mm is not None)
+                       or a.leak_observed_psi_min is not None for a in apps)
+        estimates: dict[str, object] = {"stroke_limit_mm": c.stroke_limit_mm}
+        last = next((a for a in reversed(apps) if a.stroke_mm is not None), None)
+        if last is not None:
+            estimates.update({
+                "stroke_mm": last.stroke_mm, "stroke_sigma_mm": last.stroke_sigma_mm,
+                "flow_scale": last.flow_scale, "flow_sigma": last.flow_sigma,
+                "leak_psi_min_at_90psi": last.leak_psi_min,
+                "leak_sigma_psi_min": last.leak_sigma_psi_min,
+                "last_fit_rms_kpa": last.fit_rms_kpa})
+        estimates["stroke_fits"] = sum(1 for a in apps if a.fit_accepted)
+        estimates["poor_fits"] = sum(1 for a in apps if a.fit_accepted is False)
+        out.append(ChamberStatus(c.id, chamber_state(heard, active, assessed),
+                                 tuple(sorted(active)), heard,
+                                 len(series.get(c.id, ())) or None, len(apps), estimates))
+    return tuple(out)

@@ -41,7 +41,27 @@ th{background:#f0f2f6}td.num{text-align:right;font-variant-numeric:tabular-nums}
 .verdict.incomplete{background:#fff4d6;border:2px solid #a15c00;color:#6b3d00}
 .note{background:#eef3fb;border-left:4px solid #3b6cc4;padding:.5em .8em}
 .small{font-size:.85em;color:#4b5563}img{max-width:100%;height:auto}
+.baseline{padding:.5em .8em;border-radius:6px;margin:.6em 0}
+.baseline.commissioned{background:#eef3fb;border:1px solid #3b6cc4}
+.baseline.uncommissioned{background:#fff4d6;border:2px solid #a15c00;color:#6b3d00}
+.vehicle{display:flex;gap:1.5em;flex-wrap:wrap;align-items:flex-start;margin:.6em 0}
+.unit{border:1px dashed #9ca3af;border-radius:8px;padding:.4em .7em}
+.unit h3{font-size:.95em;margin:0 0 .3em 0}
+.axle{display:flex;align-items:center;gap:.3em;margin:.3em 0}
+.axle .label{width:4.2em;font-size:.8em;color:#4b5563}
+.axle .beam{width:2.2em;height:6px;background:#4b5563;border-radius:3px}
+a.wheel{display:inline-block;width:9em;border-radius:7px;border:2px solid #1f2937;
+text-align:center;font-size:.8em;line-height:1.2;padding:.2em .3em;text-decoration:none}
+a.wheel b{display:block}
+.s-ok{background:#c7ecd2;color:#0b4a1f}.s-warning{background:#fde3a7;color:#6b3d00}
+.s-fault{background:#f6b4ad;color:#7a1410}.s-not_assessed{background:#e5e7eb;color:#374151}
+.s-silent{background:#374151;color:#fff}
+section.wheel-section{border-top:1px solid #ccd;margin-top:1em}
 """
+
+#: How each chamber state is written.
+STATE_TEXT = {"ok": "OK", "warning": "WARNING", "fault": "FAULT", "not_assessed": "NOT ASSESSED",
+              "silent": "SILENT"}
 
 
 def _e(value) -> str:
@@ -155,6 +175,137 @@ def timeline_figure(report: InspectionReport) -> str | None:
     return _png(fig)
 
 
+def state_line(report: InspectionReport, chamber_id: str) -> str:
+    """One line for people: ``SILENT: no frame from 0x24``, ``FAULT: PUSHROD_...``, ..."""
+    st = report.status_of(chamber_id)
+    info = report.info(chamber_id)
+    if st is None:
+        return "state unknown"
+    src = f" from 0x{info.source_address:02X}" if info is not None else ""
+    faults = ", ".join(st.active_faults)
+    if st.status == "silent":
+        if not st.heard:
+            return f"SILENT: no frame{src}" + (f" ({faults})" if faults else "")
+        return f"SILENT: no frame{src} lately ({faults})"
+    if st.status in ("fault", "warning"):
+        return f"{STATE_TEXT[st.status]}: {faults}"
+    if st.status == "not_assessed":
+        return ("NOT ASSESSED: heard, but no application gave accepted stroke, flow or leak "
+                "evidence")
+    return "OK: assessed, no active fault"
+
+
+def _baseline_html(report: InspectionReport) -> str:
+    b = report.baseline
+    if not b:
+        return ('<div id="baseline" class="baseline">Baseline: not known (the log does not '
+                'say which baseline its diagnostics used)</div>')
+    if b.get("status") == "commissioned":
+        sw = f" by airbrake-diag {_e(b['software_version'])}" if b.get("software_version") else ""
+        return (f'<div id="baseline" class="baseline commissioned">Baseline: commissioned: '
+                f'{_e(b.get("origin", "?"))}, made {_e(b.get("created_at", "?"))}{sw}</div>')
+    diffs = []
+    for st in report.chamber_status:
+        for d in st.estimates.get("baseline_differences", None) or ():
+            diffs.append(f"<li>{_e(st.chamber_id)}: {_e(d)}</li>")
+    body = ("<ul>" + "".join(diffs) + "</ul>") if diffs else (
+        '<p class="small">No difference from Table I was measured (or this log does not '
+        'hold them: run the report on the raw log to recompute).</p>')
+    return (f'<div id="baseline" class="baseline uncommissioned"><b>UNCOMMISSIONED: judged on '
+            f'Table I</b> (the TAMU bench), not on this truck&#39;s own healthy values. '
+            f'{_e(b.get("note", ""))} Differences from Table I, reported as such and not as '
+            f'faults:{body}</div>')
+
+
+def _wheel(report: InspectionReport, chamber_id: str) -> str:
+    st = report.status_of(chamber_id)
+    state = st.status if st is not None else "not_assessed"
+    return (f'<a class="wheel s-{_e(state)}" id="wheel-{_e(chamber_id)}" '
+            f'href="#chamber-{_e(chamber_id)}" title="{_e(state_line(report, chamber_id))}">'
+            f'<b>{_e(chamber_id)}</b>{_e(STATE_TEXT.get(state, state))}</a>')
+
+
+def vehicle_html(report: InspectionReport) -> str:
+    """The vehicle as units, axles and wheels (from axle/side), each wheel coloured by its
+    state and linked to its section; chambers without a position in a row of their own."""
+    units: dict[str, dict[int, dict[str, list[str]]]] = {}
+    loose = []
+    for c in report.chambers:
+        if c.axle is None or c.side is None:
+            loose.append(c.id)
+            continue
+        units.setdefault(c.unit, {}).setdefault(c.axle, {"left": [], "right": []})[
+            "right" if c.side == "right" else "left"].append(c.id)
+    order = sorted(units, key=lambda u: (u != "tractor", u != "trailer", u))
+    out = ['<div class="vehicle" id="vehicle">']
+    for unit in order:
+        out.append(f'<div class="unit" id="unit-{_e(unit)}"><h3>{_e(unit)}</h3>')
+        for axle in sorted(units[unit]):
+            a = units[unit][axle]
+            out.append(f'<div class="axle"><span class="label">axle {axle}</span><span>'
+                       + "".join(_wheel(report, i) for i in a["left"])
+                       + '</span><span class="beam"></span><span>'
+                       + "".join(_wheel(report, i) for i in a["right"]) + '</span></div>')
+        out.append('</div>')
+    if loose:
+        out.append('<div class="unit" id="unit-unplaced"><h3>chambers without a wheel '
+                   'position</h3><div class="axle">'
+                   + "".join(_wheel(report, i) for i in loose) + '</div></div>')
+    out.append('</div>')
+    return "".join(out)
+
+
+def _num_row(label: str, value: str) -> str:
+    return f'<tr><th>{_e(label)}</th><td class="num">{value}</td></tr>'
+
+
+def _pm(est, key: str, sigma_key: str, digits: int, unit: str = "") -> str:
+    x, s = est.get(key), est.get(sigma_key)
+    if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x):
+        return "&ndash;"
+    sig = (f" &plusmn; {s:.{digits}f}" if isinstance(s, (int, float))
+           and not isinstance(s, bool) and math.isfinite(s) else "")
+    return f"{x:.{digits}f}{sig}{unit}"
+
+
+def _estimates_table(report: InspectionReport, chamber_id: str) -> str:
+    st = report.status_of(chamber_id)
+    if st is None:
+        return ""
+    e = st.estimates
+    rows = [_num_row("stroke estimate [mm]", _pm(e, "stroke_mm", "stroke_sigma_mm", 1)
+                     + f" (limit {_fmt(e.get('stroke_limit_mm'))})"),
+            _num_row("flow-area scale [-]", _pm(e, "flow_scale", "flow_sigma", 3)),
+            _num_row("leak at 90 psig [psi/min]",
+                     _pm(e, "leak_psi_min_at_90psi", "leak_sigma_psi_min", 2)),
+            _num_row("frames heard", "&ndash;" if st.frames is None else str(st.frames)),
+            _num_row("applications", str(st.applications))]
+    for key, label in (("stroke_fits", "accepted stroke fits"), ("poor_fits",
+                       "fits rejected by the fit gate"), ("last_fit_rms_kpa",
+                       "last fit RMS [kPa]"), ("fit_gate_kpa", "fit gate [kPa]"),
+                       ("noise_kpa", "sensor noise [kPa]")):
+        v = e.get(key)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            rows.append(_num_row(label, f"{v:g}" if isinstance(v, int) else _fmt(v, 2)))
+    spread = e.get("spread")
+    if isinstance(spread, dict) and spread.get("n"):
+        def tri(k: str, d: int) -> str:
+            v = spread.get(k)
+            return ("&ndash;" if not isinstance(v, (list, tuple)) or len(v) != 3 else
+                    " / ".join(_fmt(x, d) for x in v))
+        rows.append(_num_row(f"spread over {spread['n']} fits: stroke [mm] min/median/max",
+                             tri("stroke_mm", 1)))
+        rows.append(_num_row("flow scale min/median/max", tri("flow_scale", 3)))
+    rng = e.get("stroke_range_mm")
+    if isinstance(rng, (list, tuple)) and len(rng) == 2:
+        rows.append(_num_row("stroke range uncommissioned [mm]",
+                             f"{_fmt(rng[0])} to {_fmt(rng[1])}"))
+    diffs = e.get("baseline_differences") or ()
+    extra = ("<ul class=\"small\">" + "".join(f"<li>{_e(d)}</li>" for d in diffs) + "</ul>"
+             if diffs else "")
+    return '<table class="estimates">' + "".join(rows) + "</table>" + extra
+
+
 def _img(b64: str, alt: str) -> str:
     return f'<img alt="{_e(alt)}" src="data:image/png;base64,{b64}">'
 
@@ -185,6 +336,36 @@ def render_html(report: InspectionReport) -> str:
         w(f'<p class="note" id="diagnostics-note">{_e(r.diagnostics_note)}</p>')
     for note in r.notes:
         w(f'<p class="note">{_e(note)}</p>')
+    w(_baseline_html(r))
+
+    # ------------------------------------------------------------- wheels
+    counts = {}
+    for st in r.chamber_status:
+        counts[st.status] = counts.get(st.status, 0) + 1
+    w(f'<h2>Wheels</h2><p class="small">Every configured chamber by its state at the end of '
+      f'the log ({", ".join(f"{n} {STATE_TEXT.get(k, k).lower()}" for k, n in counts.items())}'
+      f'); a wheel links to its section with pressure against the model and its '
+      f'estimates.</p>')
+    w(vehicle_html(r))
+    w('<table id="chamber-states"><tr><th>chamber</th><th>unit</th><th>position</th>'
+      '<th>source address</th><th>state</th></tr>')
+    for c in r.chambers:
+        st = r.status_of(c.id)
+        cls = {"fault": "red", "warning": "amber", "ok": "pass"}.get(
+            st.status if st else "", "na")
+        w(f'<tr class="chamber-state" data-status="{_e(st.status if st else "")}">'
+          f'<td><a href="#chamber-{_e(c.id)}">{_e(c.id)}</a></td><td>{_e(c.unit)}</td>'
+          f'<td>{_e(c.position)}</td><td class="num">0x{c.source_address:02X}</td>'
+          f'<td class="{cls}">{_e(state_line(r, c.id))}</td></tr>')
+    w('</table>')
+    if r.unconfigured_sources:
+        w('<p class="amber">Sources that send our messages but are not in the vehicle '
+          'config:</p><ul id="unconfigured">')
+        for u in r.unconfigured_sources:
+            frames = u.get("frames")
+            w(f'<li>{_e(u.get("text", ""))}'
+              + (f' ({_e(frames)} frames)' if frames is not None else '') + '</li>')
+        w('</ul>')
 
     # ------------------------------------------------------------- vehicle and config
     w('<h2>Vehicle and configuration</h2><table><tr><th>chamber</th><th>source address</th>'
@@ -281,18 +462,43 @@ def render_html(report: InspectionReport) -> str:
       f'diagnostics&#39; estimates after each chamber&#39;s latest application, not a '
       f'measurement: an estimate within {crit.k_sigma:g} sigma of a boundary is flagged for '
       f'a manual check. Verdict: <b>{_e(cv.verdict)}</b>{could}.</p>')
+    by_unit = r.cvsa_by_unit()
+    if len(by_unit) > 1:
+        parts = ", ".join(f"{_e(u)} {d:g} of {n} defective" + (f" ({m} not assessed)" if m
+                                                                else "")
+                          for u, (d, n, m) in by_unit.items())
+        w(f'<p class="small" id="cvsa-units">The 20 % rule counts the whole combination '
+          f'(CVSA: the service brakes of the vehicle or combination); by unit, for the '
+          f'repair: {parts}.</p>')
 
     # ------------------------------------------------------------- plots
-    w('<h2>Measured against model pressure, and residuals</h2>'
+    w('<h2>Per wheel: measured against model pressure, residuals and estimates</h2>'
       '<p class="small">The model is the fault-free thesis model run in lockstep with the '
       'measured inputs; the residual is measured minus model. Grey: applications; red: the '
       'chamber&#39;s active faults.</p>')
+    traced = {tr.chamber_id for tr in r.traces}
+    for c in r.chambers:
+        st = r.status_of(c.id)
+        state = st.status if st is not None else ""
+        w(f'<section class="wheel-section" id="chamber-{_e(c.id)}" data-status="{_e(state)}">'
+          f'<h3>{_e(c.id)} &middot; {_e(c.unit)} {_e(c.position)} &middot; Type {_e(c.type)} '
+          f'{"long" if c.long_stroke else "standard"} stroke &middot; 0x{c.source_address:02X}'
+          f'</h3><p class="state {_e(state)}"><b>{_e(state_line(r, c.id))}</b></p>')
+        w(_estimates_table(r, c.id))
+        tr = r.trace(c.id)
+        if tr is not None:
+            w(f'<p class="small">residual RMS {_fmt(tr.residual_rms_kpa)} kPa, largest '
+              f'|residual| {_fmt(tr.residual_max_abs_kpa)} kPa over {tr.t_s.size} samples</p>')
+            w(_img(trace_figure(r, tr), f"{tr.chamber_id}: measured and model pressure, "
+                                        f"residual"))
+        else:
+            w('<p class="small">No chamber data in the log: nothing to plot.</p>')
+        w('</section>')
     for tr in r.traces:
-        w(f'<h3>{_e(tr.chamber_id)}</h3><p class="small">residual RMS '
-          f'{_fmt(tr.residual_rms_kpa)} kPa, largest |residual| '
-          f'{_fmt(tr.residual_max_abs_kpa)} kPa over {tr.t_s.size} samples</p>')
-        w(_img(trace_figure(r, tr), f"{tr.chamber_id}: measured and model pressure, residual"))
-    if not r.traces:
+        if tr.chamber_id not in {c.id for c in r.chambers}:
+            w(f'<h3>{_e(tr.chamber_id)} (not in the vehicle config)</h3>')
+            w(_img(trace_figure(r, tr), f"{tr.chamber_id}: measured and model pressure"))
+    if not traced:
         w('<p>No chamber data in the log.</p>')
     w(f'<p class="small">airbrake-diag inspection report of <code>{_e(r.source)}</code>.</p>'
       '</body></html>\n')

@@ -5,7 +5,10 @@ messages to the pure :func:`~airbrake_diag.report.data.build_report`. A log with
 ``/diag/...`` topics (a simulator log, a candump log, a log of a daemon that ran without the
 diagnostics stage) is first replayed through the pipeline and the diagnostics into a
 temporary MCAP file (:func:`airbrake_diag.replay.replay_file`), which is deleted afterwards;
-the report says so.
+the report says so, and takes the chamber states, the baseline and the unconfigured sources
+from that run's diagnostics summary. A log with its own diagnostics topics is reported as it
+was judged: the baseline from the vehicle config and the baseline stored in the log, the
+chamber states derived from its topics.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from airbrake_diag.io import mcap_log
 from airbrake_diag.io.diag_log import TOPIC_APPLICATIONS, TOPIC_FAULTS, ekf_topic
 from airbrake_diag.io.mcap_log import LogMessage, chamber_topic, iter_messages, read_metadata
 from airbrake_diag.report.data import InspectionReport, build_report
+from airbrake_diag.stream.inspector import baseline_description
 from airbrake_diag.vehicle import VehicleConfig, config_dir
 
 
@@ -85,6 +89,7 @@ def load_report(path: str | Path, vehicle: VehicleConfig | None = None,
             raise ConfigError(f"{path}: the vehicle config has no chambers")
         messages, has_diag = _read(path, vehicle)
     note = None
+    diag_summary = None
     if not has_diag or baseline is not None:
         with tempfile.TemporaryDirectory(prefix="airbrake-diag-report-") as tmp:
             out = Path(tmp) / "diagnostics.mcap"
@@ -94,6 +99,7 @@ def load_report(path: str | Path, vehicle: VehicleConfig | None = None,
                 raise LogFormatError(f"{path}: the log has no CAN frames to run the "
                                      f"diagnostics on")
             messages, _ = _read(out, vehicle)
+            diag_summary = summary.diagnostics
             if not metadata:
                 metadata = read_metadata(out)
         why = (f"judged against the baseline {baseline}" if baseline is not None else
@@ -105,4 +111,5 @@ def load_report(path: str | Path, vehicle: VehicleConfig | None = None,
         raise LogFormatError(f"{path}: no chamber data (/chamber/<id>) for the chambers of "
                              f"the vehicle config ({', '.join(c.id for c in vehicle.chambers)})")
     return build_report(messages, vehicle=vehicle, metadata=metadata, source=str(path),
-                        timing=timing, diagnostics_note=note)
+                        timing=timing, diagnostics_note=note, summary=diag_summary,
+                        baseline=baseline_description(vehicle))
