@@ -117,6 +117,10 @@ D_XPE, D_HEAD, D_PHASE0 = 0, 1, 2
 F_IN, F_EX, F_LEAK = 0, 1, 2
 
 _jit = numba.njit(cache=True, fastmath=False, nogil=True)
+#: The per-stage functions are inlined into the step at numba's IR level: as calls, each
+#: passes a dozen arrays whose reference counts numba raises and lowers (atomic operations)
+#: on every call, which tripled the cost of a one-chamber step.
+_jit_inline = numba.njit(cache=True, fastmath=False, nogil=True, inline="always")
 
 
 @_jit
@@ -207,7 +211,7 @@ def pressure_from_scaled_mass(c, vp, o, gamma):
     return p
 
 
-@_jit
+@_jit_inline
 def relay_piston(p_c, p_d, kp, v, p_atm):
     """Unbounded (inlet, exhaust) openings [m] of a relay-type piston, (4.35)/(4.37) gauge form.
 
@@ -223,7 +227,7 @@ def relay_piston(p_c, p_d, kp, v, p_atm):
     return x_in, x_ex
 
 
-@_jit
+@_jit_inline
 def _delivery_means(p, out_ptr, out_idx, pd):
     for v in range(pd.shape[0]):
         s = 0.0
@@ -234,7 +238,7 @@ def _delivery_means(p, out_ptr, out_idx, pd):
         pd[v] = s / (b - a) if b > a else 0.0
 
 
-@_jit
+@_jit_inline
 def valve_openings(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, kp, out_ptr, out_idx,
                    pd, ps, x_in, x_ex):
     """Delivery pressure (mean of outputs), supply and unbounded openings of every valve."""
@@ -257,7 +261,7 @@ def valve_openings(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, kp, out_ptr, 
             x_ex[v] = b
 
 
-@_jit
+@_jit_inline
 def _junction_net(pj, p, a, b, out_idx, vp, hose_full, ps_v, area_in, area_ex, prm):
     """Net mass flow [kg/s] into a valve's (massless) delivery junction at pressure ``pj``:
     (4.66) in from the supply through the inlet seat and out through the exhaust seat, minus
@@ -286,7 +290,7 @@ JUNCTION_ATOL_PA = 0.5
 JUNCTION_STEP_PA = 20.0
 
 
-@_jit
+@_jit_inline
 def junction_pressure(p, a, b, out_idx, vp, hose_full, ps_v, area_in, area_ex, prm, x0):
     """Pressure [Pa abs] of a valve's delivery junction: the root of :func:`_junction_net`.
 
@@ -361,7 +365,7 @@ def junction_pressure(p, a, b, out_idx, vp, hose_full, ps_v, area_in, area_ex, p
     return z
 
 
-@_jit
+@_jit_inline
 def stage_flows(p, p_res, p_sup, f_p, x_p, x_pe_ref, ctrl, prm, vp, kp, out_ptr, out_idx,
                 wk, kv, kr, vflow, kflow):
     """Net mass flows [kg/s] into every volume (``kv``) and reservoir (``kr``) at one stage.
@@ -466,7 +470,7 @@ N_WORK_V = 11
 N_WORK_K = 14
 
 
-@_jit
+@_jit_inline
 def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, out_idx,
              vflow, kflow, wv, wk):
     """Advance the vehicle in place by one classical RK4 step of ``dt`` [s], inputs held.
