@@ -38,7 +38,15 @@ What the daemon survives, and how (it never dies on bus trouble):
   link is up again (checked on vcan in a VM: down/up and delete/re-add both reconnect);
 * an exception from ``Pipeline.step`` on one frame (a bug, or input nobody foresaw): counted,
   reported at a bounded rate (``pipeline_error``); the raw frame is still logged;
-* a full frame queue: counted, warned about once a second (``queue_overflow``).
+* a full frame queue: counted, warned about once a second (``queue_overflow``);
+* a frame out of bounds (:mod:`airbrake_diag.bounds`: a NaN, negative or absurd receive
+  time, more than 8 data bytes, CAN FD): counted (``frames_rejected``), reported at a bounded
+  rate (``frame_rejected``), neither processed nor logged; not a bus error;
+* a receive path that makes no progress: a ``recv`` that has not returned for
+  :data:`RECV_STALL_S`, a pipeline or writer that has not come round its loop: the watchdog
+  pings stop and STATUS says which (:meth:`Daemon.receive_problem`); at a stop, a receive
+  thread stuck in ``recv`` is abandoned after :data:`RX_ABANDON_S` so that the log is still
+  closed valid.
 
 A failure to write the log is not survived: the daemon stops (:attr:`Daemon.failure`) and the
 CLI exits non-zero, so that systemd restarts it into a new file.
