@@ -12,7 +12,9 @@ Threads, each owning one thing::
                                --(frames + records, batches)--> writer queue (bounded: blocks)
                diagnostics (EKF, applications, faults) on the same records, in the same thread
     writer queue -> [writer]   owns the log (McapLog): writes everything, flush() every 1 s
-    DM1 queue ---> [dm1]       (only with [diagnostics] dm1_broadcast) sends DM1, BAM paced
+    DM1 queue ---> [dm1]       (only with [diagnostics] dm1_broadcast) sends DM1, BAM paced;
+                               the J1939-81 node: address claim, Requests (their frames come
+                               straight from the receive thread)
                     [monitor]  receive-path health -> sd_notify READY / WATCHDOG / STATUS;
                                queue-overflow warnings
     main thread:   signals -> Daemon.request_stop(); waits; prints the summary (CLI)
@@ -820,6 +822,7 @@ class Daemon:
         monotonic_ns = time.monotonic_ns
         next_link_check = monotonic_ns() + int(LINK_CHECK_PERIOD_S * 1e9)
         t_max_s = T_MAX_S
+        node_watch = self.node is not None
         while not self._stop_requested:
             self._rx_beat_ns = monotonic_ns()
             self._rx_in_recv = True
@@ -840,8 +843,13 @@ class Daemon:
             if not (0.0 <= ts <= t_max_s) or msg.is_fd or len(msg.data) > CAN_MAX_DLEN:
                 self._reject(msg)
                 continue
+            frame = message_to_frame(msg, channel)
+            if node_watch and frame.is_extended and is_node_frame(frame.arbitration_id):
+                # to the J1939 node at once, not behind the pipeline's backlog: a contending
+                # address claim is answered even while the model is seconds behind
+                self._node_put(frame)
             try:
-                put((now, message_to_frame(msg, channel)))
+                put((now, frame))
             except queue.Full:
                 stats.frames_dropped += 1
                 if self._full_since_ns is None:
@@ -870,7 +878,6 @@ class Daemon:
     def _pipeline_loop(self) -> None:
         frames = self._frames
         diagnose = self.diagnostics is not None
-        node_watch = self.node is not None
         step = self.pipeline.step
         stats = self.stats
         latency = stats.latency
@@ -899,8 +906,6 @@ class Daemon:
                 while self._events:
                     batch.append([self._events.popleft()])
                 for rx_ns, frame in items:
-                    if node_watch and frame.is_extended and is_node_frame(frame.arbitration_id):
-                        self._node_put(frame)
                     try:
                         records = step(frame)
                     except Exception as exc:  # noqa: BLE001 - one bad frame must not stop us
@@ -1100,7 +1105,7 @@ class Daemon:
     def _dm1_loop(self) -> None:
         """The J1939 node and the DM1 sender: claim the address once the bus is open (again
         after a reconnect), answer Address Claimed and Request frames handed over by the
-        pipeline thread, and send each due DM1 (a BAM's TP.DT packets 50 ms apart) only while
+        receive thread, and send each due DM1 (a BAM's TP.DT packets 50 ms apart) only while
         the address is ours: a DM1 due during the 250 ms claim goes out when it holds; after
         Cannot Claim nothing more is sent (counted as dm1_not_sent)."""
         node = self.node
@@ -1178,7 +1183,7 @@ class Daemon:
                     self._emit("dm1_send_failed", "dm1", _describe(exc))
 
     def _node_put(self, frame: RawFrame) -> None:
-        """An Address Claimed or Request frame to the node (never blocks the pipeline)."""
+        """An Address Claimed or Request frame to the node (never blocks the receiver)."""
         try:
             self._node_in.put_nowait((time.monotonic_ns(), frame.arbitration_id, frame.data))
         except queue.Full:

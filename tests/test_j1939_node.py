@@ -297,3 +297,27 @@ def test_with_no_address_left_the_daemon_yields_and_stops_sending_dm1(live, monk
     assert ours == []                  # silent: no DM1 from any address
     assert daemon.stats.dm1_not_sent > 0
     assert "raised cannot_claim [j1939]" in events.getvalue()
+
+
+def test_a_contending_claim_is_answered_while_the_pipeline_is_seconds_behind(live):
+    """The node's frames come from the receive thread: a model backlog (here 5 ms per
+    frame, 1,000 frames queued: 5 s) does not delay the move."""
+    daemon, peer, sender, frames, events = live
+    sa = daemon.vehicle.diagnostics.dm1_source_address
+    step = daemon.pipeline.step
+
+    def slow_step(frame):
+        time.sleep(0.005)
+        return step(frame)
+
+    daemon.pipeline.step = slow_step
+    daemon.start()
+    wait_for(lambda: daemon.node.can_transmit, "our claim to hold")
+    _feed(sender, frames, 1000)
+    sent_at = time.monotonic()
+    peer.ecu.send_message(claim(sa, 0x0123)[0], True, claim(sa, 0x0123)[1])
+    wait_for(lambda: daemon.node.address != sa, "our node to move")
+    took = time.monotonic() - sent_at
+    behind = 1000 - daemon.stats.frames_processed
+    print(f"\nmoved {took:.3f} s after the rival's claim, the pipeline {behind} frames behind")
+    assert behind > 0          # the backlog was real when the node had already moved
