@@ -256,6 +256,9 @@ def test_inspector_page_shows_the_fault_of_a_replayed_log(tmp_path):
                 return n;
               })(),
               received: document.getElementById('counters').textContent,
+              baseline: document.getElementById('baseline').textContent,
+              wheel: document.getElementById('wheel-front_left').dataset.status,
+              state: document.querySelector('#chamber-front_left .status').textContent,
             };
         })()""")
         png = browser.screenshot()
@@ -287,6 +290,10 @@ def test_inspector_page_shows_the_fault_of_a_replayed_log(tmp_path):
     assert "past limit < 1/4 in" in shown["stroke"] and "44.45 mm" in shown["stroke"]
     assert shown["cvsa"][0][4].startswith("past limit < 1/4 in") and shown["cvsa"][0][5] == "0.5"
     assert shown["plotted"] > 500, "nothing drawn on the pressure plot"
+    # the bench config takes Table I as its baseline; the one wheel is red with its fault
+    assert shown["baseline"].startswith("Baseline: commissioned: Table I")
+    assert shown["wheel"] == "fault"
+    assert shown["state"] == "FAULT: PUSHROD_OUT_OF_ADJUSTMENT"
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
     out = os.environ.get("AIRBRAKE_INSPECTOR_PNG")
     if out:

@@ -77,6 +77,11 @@ def test_report_in_chromium_shows_fault_applications_and_cvsa(pushrod_report):
     assert "OUT OF SERVICE" in verdict and "0.5 of 1 service brake defective" in verdict
     assert "past limit &lt; 1/4 in" in text_of(dom, "cvsa")
     assert "replayed through the pipeline and the diagnostics" in text_of(dom, "diagnostics-note")
+    # which baseline judged it, and the one wheel in its state, linked to its section
+    assert text_of(dom, "baseline").startswith("Baseline: commissioned: Table I")
+    assert re.search(r'<a class="wheel s-fault" id="wheel-front_left" href="#chamber-front_left"',
+                     dom)
+    assert "FAULT: PUSHROD_OUT_OF_ADJUSTMENT" in text_of(dom, "chamber-states")
 
 
 def test_report_is_self_contained_and_small(pushrod_report):
@@ -106,6 +111,10 @@ def test_report_of_a_replayed_log_reads_its_diagnostics_and_agrees(tmp_path):
     assert from_log.chambers[0].type == "20" and from_log.chambers[0].stroke_limit_mm == 44.45
     # the log's residual: a push rod out of adjustment makes the chamber lag the model
     assert from_log.traces[0].residual_rms_kpa > 20.0
+    # the chamber's state derived from the log equals the diagnostics summary's
+    assert [(s.chamber_id, s.status, s.active_faults) for s in from_log.chamber_status] == \
+        [(s.chamber_id, s.status, s.active_faults) for s in in_memory.chamber_status] == \
+        [("front_left", "fault", ("PUSHROD_OUT_OF_ADJUSTMENT",))]
 
 
 def msg(topic: str, t_ns: int, value: dict, seq: int = 1) -> LogMessage:

@@ -15,8 +15,8 @@ from __future__ import annotations
 import ipaddress
 import json
 import math
-from importlib import resources
 from collections.abc import Sequence
+from importlib import resources
 from typing import TYPE_CHECKING, Any
 
 from airbrake_diag.errors import AirbrakeDiagError
@@ -183,8 +183,9 @@ class ChamberStatusTracker:
     SENSOR_STALE active), "fault" (a red fault active), "warning" (an amber one),
     "not_assessed" (heard, but no application gave accepted stroke/flow or leak evidence),
     "ok". ``chambers``: (id, J1939 source address or None) of every configured chamber;
-    chambers first named by a record are added. Each ``on_*`` method returns whether the
-    status of some chamber (or the list of unconfigured sources) changed.
+    chambers first named by a record are added. Each ``on_*`` method returns whether what
+    :meth:`body` says changed (a state, a chamber's active faults, heard or assessed, the
+    unconfigured sources).
     """
 
     def __init__(self, chambers: Sequence[tuple[str, int | None]] = ()) -> None:
@@ -204,9 +205,13 @@ class ChamberStatusTracker:
             self._sa[cid] = sa
             self._faults[cid] = {}
 
-    def _changed(self, before: dict[str, str], t_ns: int) -> bool:
+    def _snapshot(self) -> tuple:
+        return (self.states(), {cid: sorted(f) for cid, f in self._faults.items()},
+                frozenset(self._heard), frozenset(self._assessed))
+
+    def _changed(self, before: tuple, t_ns: int) -> bool:
         self.t_ns = int(t_ns)
-        return before != self.states()
+        return before != self._snapshot()
 
     def state(self, cid: str) -> str:
         """The state of one chamber (see the class docstring)."""
@@ -224,7 +229,7 @@ class ChamberStatusTracker:
 
     def on_heard(self, chamber_id: str, t_ns: int) -> bool:
         """The chamber's first sample (its sensor is heard)."""
-        before = self.states()
+        before = self._snapshot()
         self._add(str(chamber_id))
         self._heard.add(str(chamber_id))
         return self._changed(before, t_ns)
@@ -234,7 +239,7 @@ class ChamberStatusTracker:
         cid = message.get("chamber_id")
         if cid is None:
             return False
-        before = self.states()
+        before = self._snapshot()
         self._add(cid)
         if message["edge"] == "raised":
             self._faults[cid][message["code"]] = message["severity"]
@@ -244,7 +249,7 @@ class ChamberStatusTracker:
 
     def on_application(self, message: dict[str, Any]) -> bool:
         """An ``application`` message: accepted stroke/flow or leak evidence assesses it."""
-        before = self.states()
+        before = self._snapshot()
         cid = message["chamber_id"]
         self._add(cid)
         ev = message.get("evidence") or {}
@@ -330,9 +335,9 @@ def parse_client_message(message: str | bytes) -> frozenset[str]:
     """The kinds a ``subscribe`` message asks for, or :class:`ClientMessageError`.
 
     The one message a client may send: ``{"type": "subscribe", "kinds": [...]}`` with a
-    non-empty subset of :data:`SUBSCRIBABLE_KINDS` (``version`` optional, and then 1). Binary frames are
-    refused with close code 1003 (unsupported data); anything else with 1008 (policy
-    violation).
+    non-empty subset of :data:`SUBSCRIBABLE_KINDS` (``version`` optional, and then 1).
+    Binary frames are refused with close code 1003 (unsupported data); anything else with
+    1008 (policy violation).
     """
     if isinstance(message, bytes | bytearray | memoryview):
         raise ClientMessageError(1003, "binary messages are not accepted")
