@@ -146,7 +146,7 @@ class Pipeline:
         self._chambers: dict[str, _Chamber] = {}
         self._chamber_src: dict[str, _Source] = {}
         for c in vehicle.chambers:
-            params = vehicle.model_for(c)
+            params = vehicle.diagnosis_model_for(c)   # the baseline's, if commissioned
             self._chambers[c.id] = _Chamber(c, BrakeModel(params), params.flow.p_atm_pa)
             self._chamber_src[c.id] = _Source(c.id, t_out)
         self._sources = [self._treadle, self._supply, *self._chamber_src.values()]

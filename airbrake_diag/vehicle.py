@@ -220,6 +220,13 @@ class VehicleConfig:
         """Model parameters of one chamber: Table I with the chamber type's area (4.55)."""
         return self.model.replace_section("chamber", a_b_m2=chamber.area_m2)
 
+    def diagnosis_model_for(self, chamber: ChamberConfig) -> ModelParams:
+        """The fault-free model the diagnosis compares with: :meth:`model_for` with this
+        vehicle's commissioned baseline (dead volume, preload, flow) applied, if it has one."""
+        params = self.model_for(chamber)
+        b = self.baseline.for_chamber(chamber.id) if self.baseline is not None else None
+        return b.apply_to(params) if b is not None else params
+
 
 # --------------------------------------------------------------------------- schema (pydantic)
 # Strict: no coercion (a quoted number is a string, a bool is not an int); a float field takes

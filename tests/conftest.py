@@ -23,3 +23,34 @@ def p_atm(params):
 def psig(params):
     """Gauge psi -> absolute Pa."""
     return lambda value: params.flow.p_atm_pa + value * PSI_PA
+
+
+@pytest.fixture(scope="session")
+def truck_vehicle():
+    """The bench vehicle config as a truck nobody commissioned (no Table I baseline)."""
+    import dataclasses
+
+    from airbrake_diag.vehicle import load_vehicle
+
+    return dataclasses.replace(load_vehicle(), baseline_path=None, baseline=None)
+
+
+@pytest.fixture(scope="session")
+def long_hose(truck_vehicle):
+    """``airbrake_diag.sim.truck``'s plant (not our model): twice the bench's hose, an 8 ms
+    line delay, a 20 % stronger return spring, up to 20 N of push-rod breakaway friction per
+    application, a healthy 38 mm (1.5 in) push rod."""
+    from airbrake_diag.sim.truck import bench_hose_volume_m3, bench_truck
+
+    prm = truck_vehicle.model_for(truck_vehicle.chambers[0])
+    return bench_truck(prm, hose_volume_m3=2.0 * bench_hose_volume_m3(), delay_s=0.008,
+                       friction_max_n=20.0, return_spring_preload_n=1.2 * prm.chamber.f_kbi_n,
+                       pushrod_contact_stroke_m=0.038)
+
+
+@pytest.fixture(scope="session")
+def snap_cycles_100(truck_vehicle):
+    """Three snap full applications from 100 psig, held 2 s (an inspection sequence)."""
+    from airbrake_diag.sim.scenarios import build_scenario
+
+    return build_scenario("snap_cycles_100", truck_vehicle.model_for(truck_vehicle.chambers[0]))

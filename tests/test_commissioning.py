@@ -33,7 +33,7 @@ from airbrake_diag.replay import replay_frames
 from airbrake_diag.sim.frames import simulate_frames
 from airbrake_diag.sim.scenarios import build_scenario
 from airbrake_diag.sim.sensors import SensorSpec
-from airbrake_diag.sim.truck import bench_hose_volume_m3, bench_truck, simulate_truck_frames
+from airbrake_diag.sim.truck import simulate_truck_frames
 from airbrake_diag.vehicle import load_vehicle
 
 SENSOR = SensorSpec(noise_std=0.3, quantum=0.1)
@@ -46,28 +46,9 @@ def bench():
 
 
 @pytest.fixture(scope="module")
-def uncommissioned_bench(bench):
-    """The bench vehicle config without its Table I baseline (a truck nobody commissioned)."""
-    return dataclasses.replace(bench, baseline_path=None, baseline=None)
-
-
-@pytest.fixture(scope="module")
-def long_hose(bench):
-    prm = bench.model_for(bench.chambers[0])
-    return bench_truck(prm, hose_volume_m3=2.0 * bench_hose_volume_m3(), delay_s=0.008,
-                       friction_max_n=20.0, return_spring_preload_n=1.2 * prm.chamber.f_kbi_n,
-                       pushrod_contact_stroke_m=0.038)
-
-
-@pytest.fixture(scope="module")
-def cycles(bench):
-    return build_scenario("snap_cycles_100", bench.model_for(bench.chambers[0]))
-
-
-@pytest.fixture(scope="module")
-def baseline(uncommissioned_bench, long_hose, cycles):
-    bus = simulate_truck_frames(uncommissioned_bench, cycles, long_hose, sensor=SENSOR, seed=1)
-    return commission_frames(uncommissioned_bench, bus.frames, {"front_left": 38.0},
+def baseline(truck_vehicle, long_hose, snap_cycles_100):
+    bus = simulate_truck_frames(truck_vehicle, snap_cycles_100, long_hose, sensor=SENSOR, seed=1)
+    return commission_frames(truck_vehicle, bus.frames, {"front_left": 38.0},
                              created_at="2026-12-17T08:00:00+00:00", software_version="test")
 
 
@@ -129,15 +110,15 @@ def test_commissioning_learns_the_long_hose_trucks_dead_volume(baseline, long_ho
 
 @pytest.mark.parametrize("stroke_mm", [38.0, 57.0])
 def test_long_hose_truck_against_its_baseline_and_uncommissioned(
-        uncommissioned_bench, long_hose, cycles, baseline, stroke_mm):
+        truck_vehicle, long_hose, snap_cycles_100, baseline, stroke_mm):
     """The issue's case: uncommissioned, a healthy long-hose truck read as restricted and its
     57 mm push rod as 28.6 mm. Commissioned, the stroke is within SAE J1953's 3.8 mm and the
     57 mm brake is PUSHROD_OUT_OF_ADJUSTMENT; uncommissioned, no red fault and no
     RESTRICTED_FLOW: the difference from Table I is reported instead."""
     plant = long_hose.with_faults(pushrod_contact_stroke_m=stroke_mm * 1e-3)
-    frames = simulate_truck_frames(uncommissioned_bench, cycles, plant, sensor=SENSOR,
+    frames = simulate_truck_frames(truck_vehicle, snap_cycles_100, plant, sensor=SENSOR,
                                    seed=2).frames
-    comm = diagnose(uncommissioned_bench, frames, baseline)
+    comm = diagnose(truck_vehicle, frames, baseline)
     ch = comm["chambers"]["front_left"]
     assert comm["baseline"]["status"] == "commissioned"
     assert abs(ch["stroke_mm"] - stroke_mm) < 3.8
@@ -147,22 +128,22 @@ def test_long_hose_truck_against_its_baseline_and_uncommissioned(
     assert ch["status"] == ("fault" if expect_pushrod else "ok")
     assert ch["spread"]["n"] == 3
 
-    unc = diagnose(uncommissioned_bench, frames, None)
+    unc = diagnose(truck_vehicle, frames, None)
     assert unc["baseline"]["status"] == "uncommissioned"
     assert not [f for f in unc["faults"] if f["severity"] == "red"]
     assert not fault_codes(unc) & PARAMETER_FAULTS
 
 
-def test_no_red_fault_uncommissioned_even_where_the_fit_matches(uncommissioned_bench, cycles):
+def test_no_red_fault_uncommissioned_even_where_the_fit_matches(truck_vehicle, snap_cycles_100):
     """Our own model with twice the dead volume (a perfect fit): a 57 mm stroke reads as
     28.5 mm on Table I; reported as a difference with the plausible stroke range, not
     PUSHROD_OUT_OF_ADJUSTMENT, and the halved flow is not RESTRICTED_FLOW."""
-    c = uncommissioned_bench.chambers[0]
-    prm = uncommissioned_bench.model_for(c)
+    c = truck_vehicle.chambers[0]
+    prm = truck_vehicle.model_for(c)
     plant = prm.replace_section("chamber", v_o1_m3=2.0 * prm.chamber.v_o1_m3, x_bmax_m=0.057)
-    frames = simulate_frames(uncommissioned_bench, cycles, plant={c.id: plant}, sensor=SENSOR,
+    frames = simulate_frames(truck_vehicle, snap_cycles_100, plant={c.id: plant}, sensor=SENSOR,
                              seed=4).frames
-    s = diagnose(uncommissioned_bench, frames, None)
+    s = diagnose(truck_vehicle, frames, None)
     ch = s["chambers"]["front_left"]
     assert ch["stroke_mm"] == pytest.approx(28.5, abs=1.0)
     assert ch["flow_scale"] == pytest.approx(0.5, abs=0.03)
@@ -174,48 +155,48 @@ def test_no_red_fault_uncommissioned_even_where_the_fit_matches(uncommissioned_b
 
 
 # ------------------------------------------------------------------ refusals
-def test_refuses_logs_without_a_usable_application(uncommissioned_bench):
+def test_refuses_logs_without_a_usable_application(truck_vehicle):
     """The thesis' periodic application never starts from a released chamber: no fit."""
-    sc = build_scenario("periodic_70", uncommissioned_bench.model)
-    frames = simulate_frames(uncommissioned_bench, sc, sensor=SENSOR, seed=1).frames
+    sc = build_scenario("periodic_70", truck_vehicle.model)
+    frames = simulate_frames(truck_vehicle, sc, sensor=SENSOR, seed=1).frames
     with pytest.raises(CommissioningError, match="usable application"):
-        commission_frames(uncommissioned_bench, frames)
+        commission_frames(truck_vehicle, frames)
 
 
-def test_refuses_logs_with_faults(uncommissioned_bench, cycles):
+def test_refuses_logs_with_faults(truck_vehicle, snap_cycles_100):
     """A leaking chamber is not a known-good brake."""
     from airbrake_diag.sim.faults import FaultSpec, apply_to_params
 
-    c = uncommissioned_bench.chambers[0]
-    prm = uncommissioned_bench.model_for(c).replace_section("supply", mode="reservoir")
+    c = truck_vehicle.chambers[0]
+    prm = truck_vehicle.model_for(c).replace_section("supply", mode="reservoir")
     plant = apply_to_params(prm, FaultSpec(leak_rate_psi_per_min=8.0))
-    frames = simulate_frames(uncommissioned_bench, cycles, plant={c.id: plant}, sensor=SENSOR,
+    frames = simulate_frames(truck_vehicle, snap_cycles_100, plant={c.id: plant}, sensor=SENSOR,
                              seed=1).frames
     with pytest.raises(CommissioningError, match="LEAK on front_left"):
-        commission_frames(uncommissioned_bench, frames)
+        commission_frames(truck_vehicle, frames)
 
 
-def test_refuses_a_fit_far_above_the_sensor_noise(uncommissioned_bench, long_hose, cycles):
+def test_refuses_a_fit_far_above_the_sensor_noise(truck_vehicle, long_hose, snap_cycles_100):
     """A chamber signal the model cannot describe (here 40 kPa of pulsation on top of the
     truck's pressure) is refused with the residual and the noise in the message."""
-    frames = simulate_truck_frames(uncommissioned_bench, cycles, long_hose, sensor=SENSOR,
+    frames = simulate_truck_frames(truck_vehicle, snap_cycles_100, long_hose, sensor=SENSOR,
                                    seed=1).frames
-    diag = diagnose_for_commissioning(uncommissioned_bench, frames)
+    diag = diagnose_for_commissioning(truck_vehicle, frames)
     trs = diag.transients["front_left"]
     bad = [dataclasses.replace(tr, chamber_kpa=tr.chamber_kpa + 40.0 * np.sin(
         2 * np.pi * 7.0 * tr.t_s)) for tr in trs]
     with pytest.raises(CommissioningError, match=r"kPa RMS, \d+x the 0\.\d\d kPa sensor noise"):
-        commission_chamber(uncommissioned_bench, uncommissioned_bench.chambers[0], bad, 38.0,
+        commission_chamber(truck_vehicle, truck_vehicle.chambers[0], bad, 38.0,
                            diag.noise_kpa("front_left"), CommissioningConfig())
 
 
-def test_refuses_an_implausible_stated_stroke(uncommissioned_bench, long_hose, cycles):
-    frames = simulate_truck_frames(uncommissioned_bench, cycles, long_hose, sensor=SENSOR,
+def test_refuses_an_implausible_stated_stroke(truck_vehicle, long_hose, snap_cycles_100):
+    frames = simulate_truck_frames(truck_vehicle, snap_cycles_100, long_hose, sensor=SENSOR,
                                    seed=1).frames
     with pytest.raises(CommissioningError, match="not a push-rod stroke"):
-        commission_frames(uncommissioned_bench, frames, {"front_left": 380.0})
+        commission_frames(truck_vehicle, frames, {"front_left": 380.0})
     with pytest.raises(CommissioningError, match="unknown chambers"):
-        commission_frames(uncommissioned_bench, frames, {"rear_left": 38.0})
+        commission_frames(truck_vehicle, frames, {"rear_left": 38.0})
 
 
 # ------------------------------------------------------------------ the file
@@ -265,13 +246,13 @@ def test_fit_window_median_resists_one_outlier_and_follows_a_real_change():
 
 
 # ------------------------------------------------------------------ poor fits
-def test_a_poor_fit_never_raises_a_parameter_fault(bench, cycles):
+def test_a_poor_fit_never_raises_a_parameter_fault(bench, snap_cycles_100):
     """A 57 mm push rod seen through a sensor that smears the transient (a 3 Hz low-pass):
     the fits are far worse than the noise, so they are not stroke evidence:
     MODEL_DOES_NOT_FIT, never PUSHROD_OUT_OF_ADJUSTMENT or RESTRICTED_FLOW."""
     c = bench.chambers[0]
     plant = bench.model_for(c).replace_section("chamber", x_bmax_m=0.057)
-    frames = simulate_frames(bench, cycles, plant={c.id: plant},
+    frames = simulate_frames(bench, snap_cycles_100, plant={c.id: plant},
                              sensor=SensorSpec(noise_std=0.3, lowpass_hz=3.0), seed=5).frames
     s = diagnose(bench, frames)   # the bench's own baseline (Table I)
     codes = fault_codes(s)
@@ -283,13 +264,13 @@ def test_a_poor_fit_never_raises_a_parameter_fault(bench, cycles):
 
 
 # ------------------------------------------------------------------ silent wheels
-def test_a_never_heard_chamber_is_missing_not_healthy(bench, cycles):
+def test_a_never_heard_chamber_is_missing_not_healthy(bench, snap_cycles_100):
     """A second chamber configured at 0x22 that never sends: SENSOR_MISSING, status silent;
     the first chamber is assessed as usual."""
     c0 = bench.chambers[0]
     two = dataclasses.replace(bench, chambers=(c0, dataclasses.replace(
         c0, id="front_right", source_address=0x22)))
-    frames = simulate_frames(bench, cycles, sensor=SENSOR, seed=1).frames   # only 0x21
+    frames = simulate_frames(bench, snap_cycles_100, sensor=SENSOR, seed=1).frames   # only 0x21
     s = diagnose(two, frames)
     missing = [f for f in s["faults"] if f["code"] == "SENSOR_MISSING"]
     assert [f["chamber"] for f in missing] == ["front_right"]
@@ -316,12 +297,12 @@ def frames_t0(sc) -> int:
     return FrameSchedule().t0_ns + int(round(sc.t_s[0] * 1e9))
 
 
-def test_an_unconfigured_source_address_is_named_in_the_summary(bench, cycles):
+def test_an_unconfigured_source_address_is_named_in_the_summary(bench, snap_cycles_100):
     """Frames of ABD_Chamber from 0x31, which the vehicle config does not name."""
     c0 = bench.chambers[0]
     two = dataclasses.replace(bench, chambers=(c0, dataclasses.replace(
         c0, id="rear_left", source_address=0x31)))
-    frames = simulate_frames(two, cycles, sensor=SENSOR, seed=1).frames
+    frames = simulate_frames(two, snap_cycles_100, sensor=SENSOR, seed=1).frames
     summary = replay_frames(frames, Pipeline(bench), diagnostics=Diagnostics(bench))
     unconfigured = summary.diagnostics["unconfigured_sources"]
     assert [u["source_address"] for u in unconfigured] == [0x31]

@@ -19,31 +19,11 @@ from airbrake_diag.diagnostics.commissioning import CommissioningConfig, OnlineC
 from airbrake_diag.io.baseline_file import load_baseline, save_baseline
 from airbrake_diag.io.mcap_log import McapLog
 from airbrake_diag.sim.frames import simulate_frames
-from airbrake_diag.sim.scenarios import build_scenario
 from airbrake_diag.sim.sensors import SensorSpec
-from airbrake_diag.sim.truck import bench_hose_volume_m3, bench_truck, simulate_truck_frames
+from airbrake_diag.sim.truck import simulate_truck_frames
 from airbrake_diag.vehicle import load_vehicle
 
 SENSOR = SensorSpec(noise_std=0.3, quantum=0.1)
-
-
-@pytest.fixture(scope="module")
-def truck_vehicle():
-    """The bench config as a truck nobody commissioned (no Table I baseline)."""
-    return dataclasses.replace(load_vehicle(), baseline_path=None, baseline=None)
-
-
-@pytest.fixture(scope="module")
-def long_hose(truck_vehicle):
-    prm = truck_vehicle.model_for(truck_vehicle.chambers[0])
-    return bench_truck(prm, hose_volume_m3=2.0 * bench_hose_volume_m3(), delay_s=0.008,
-                       friction_max_n=20.0, return_spring_preload_n=1.2 * prm.chamber.f_kbi_n,
-                       pushrod_contact_stroke_m=0.038)
-
-
-@pytest.fixture(scope="module")
-def cycles(truck_vehicle):
-    return build_scenario("snap_cycles_100", truck_vehicle.model_for(truck_vehicle.chambers[0]))
 
 
 @pytest.fixture
@@ -60,13 +40,13 @@ def runs(tmp_path):
         r.close()
 
 
-def test_a_never_heard_chamber_raises_sensor_missing_live(runs, cycles):
+def test_a_never_heard_chamber_raises_sensor_missing_live(runs, snap_cycles_100):
     """Configured 0x22 never sends: the daemon prints and logs SENSOR_MISSING for it."""
     bench = load_vehicle()
     c0 = bench.chambers[0]
     two = dataclasses.replace(bench, chambers=(c0, dataclasses.replace(
         c0, id="front_right", source_address=0x22)))
-    frames = simulate_frames(bench, cycles, sensor=SENSOR, seed=1).frames   # 0x21 only
+    frames = simulate_frames(bench, snap_cycles_100, sensor=SENSOR, seed=1).frames   # 0x21 only
     r = runs(two)
     t0 = frames[0].t_ns
     r.play([f for f in frames if f.t_ns - t0 <= 3_000_000_000])
@@ -79,7 +59,7 @@ def test_a_never_heard_chamber_raises_sensor_missing_live(runs, cycles):
 
 
 def test_run_commission_learns_the_baseline_then_finds_the_long_push_rod(
-        runs, truck_vehicle, long_hose, cycles, tmp_path):
+        runs, truck_vehicle, long_hose, snap_cycles_100, tmp_path):
     """The first three full applications after a brake job commission the truck (saved by
     the shell's callback); the same daemon then judges a 57 mm push rod against it."""
     saved: list[Path] = []
@@ -94,7 +74,7 @@ def test_run_commission_learns_the_baseline_then_finds_the_long_push_rod(
     r = runs(truck_vehicle, commissioner=OnlineCommissioner(
         truck_vehicle, {"front_left": 38.0}, CommissioningConfig(min_applications=3)),
         on_baseline=on_baseline)
-    healthy = simulate_truck_frames(truck_vehicle, cycles, long_hose, sensor=SENSOR,
+    healthy = simulate_truck_frames(truck_vehicle, snap_cycles_100, long_hose, sensor=SENSOR,
                                     seed=1).frames
     r.play(healthy)
     wait_for(lambda: saved, "the baseline saved", timeout_s=60.0)
@@ -103,7 +83,7 @@ def test_run_commission_learns_the_baseline_then_finds_the_long_push_rod(
     assert baseline.chambers["front_left"].stroke_mm == 38.0
     assert baseline.chambers["front_left"].v_o1_m3 > 1.2 * truck_vehicle.model.chamber.v_o1_m3
     # two seconds later the adjuster has let go: 57 mm
-    worn = simulate_truck_frames(truck_vehicle, cycles, long_hose.with_faults(
+    worn = simulate_truck_frames(truck_vehicle, snap_cycles_100, long_hose.with_faults(
         pushrod_contact_stroke_m=0.057), sensor=SENSOR, seed=2).frames
     shift = healthy[-1].t_ns + 2_000_000_000 - worn[0].t_ns
     r.play([dataclasses.replace(f, t_ns=f.t_ns + shift) for f in worn])
@@ -112,7 +92,7 @@ def test_run_commission_learns_the_baseline_then_finds_the_long_push_rod(
     r.stop()
 
 
-def test_commission_cli_then_replay_with_the_baseline(truck_vehicle, long_hose, cycles,
+def test_commission_cli_then_replay_with_the_baseline(truck_vehicle, long_hose, snap_cycles_100,
                                                       tmp_path, capsys):
     """commission LOG --stroke 1.5in --out B.json, then replay FAULTY --baseline B.json:
     the summary names the baseline and the fault; without it, uncommissioned, no red."""
@@ -125,7 +105,7 @@ def test_commission_cli_then_replay_with_the_baseline(truck_vehicle, long_hose, 
     logs = {}
     for name, spec, seed in (("commission", long_hose, 1),
                              ("worn", long_hose.with_faults(pushrod_contact_stroke_m=0.057), 2)):
-        bus = simulate_truck_frames(truck, cycles, spec, sensor=SENSOR, seed=seed)
+        bus = simulate_truck_frames(truck, snap_cycles_100, spec, sensor=SENSOR, seed=seed)
         logs[name] = tmp_path / f"{name}.mcap"
         with McapLog.open(logs[name], truck, "test") as log:
             for f in bus.frames:

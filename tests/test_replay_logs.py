@@ -94,7 +94,9 @@ def test_diagnostics_find_what_the_log_holds(replays, name):
 
 def test_stroke_and_leak_estimates_of_the_fault_logs(replays):
     est = replays["pushrod_50mm.mcap"][0].diagnostics["chambers"]["front_left"]
-    assert abs(est["stroke_mm"] - 50.8) < 2.0 and est["stroke_sigma_mm"] < 1.5
+    # sigma: the median of the fits, with the 1.5 mm model error of a real valve that does
+    # not average out over applications of one truck (docs/estimation.md, robust estimates)
+    assert abs(est["stroke_mm"] - 50.8) < 2.0 and 1.5 <= est["stroke_sigma_mm"] < 2.0
     healthy = replays["fault_free_90.mcap"][0].diagnostics["chambers"]["front_left"]
     assert abs(healthy["stroke_mm"] - 25.4) < 2.0
     assert not healthy["leak_observable"]       # regulated supply: no reservoir signal

@@ -31,6 +31,11 @@ DEMO_LOGS = (
     ("pushrod_50mm.mcap", "push rod out of adjustment: 50.8 mm stroke at shoe contact, three "
                           "snap applications"),
 )
+#: Part two: a truck that is not the bench (replay_logs/make_truck_logs.py): commissioned on
+#: its healthy log, then its worn push rod judged with and without the baseline.
+TRUCK_COMMISSION_LOG = "truck_longhose_commission.mcap"
+TRUCK_FAULT_LOG = "truck_longhose_pushrod57.mcap"
+TRUCK_STROKE_MM = 38.0
 GAP_S = 0.5
 #: ``--fast`` plays the logs this many times faster than real time.
 FAST_SPEED = 5.0
@@ -73,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise AirbrakeDiagError(f"cannot create {out_dir}: {exc.strerror or exc}") from exc
     logs = [(Path(args.logs_dir) / name, text) for name, text in DEMO_LOGS]
-    for path, _ in logs:
+    truck_logs = [Path(args.logs_dir) / n for n in (TRUCK_COMMISSION_LOG, TRUCK_FAULT_LOG)]
+    for path in [p for p, _ in logs] + truck_logs:
         if not path.is_file():
             raise AirbrakeDiagError(f"recorded log {path} is missing (see replay_logs/README.md)")
 
@@ -91,6 +97,9 @@ def run(args: argparse.Namespace) -> int:
                     events=sys.stdout, stream=hub)
     print(f"airbrake-diag demo: daemon on virtual bus {channel!r}, vehicle {vehicle.name!r}, "
           f"log {log_path}")
+    from airbrake_diag.cli.replay import baseline_line
+
+    print(f"  {baseline_line(daemon.diagnostics.baseline_info())}")
     print(f"live inspector page while the demo runs: http://127.0.0.1:{hub.port}/ "
           f"(alerts: airbrake-diag alerts --url {hub.url})", flush=True)
     switch = sys.getswitchinterval()
@@ -175,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
         plot_run(png, inputs, result, params,
                  f"apply_exhaust_90: {SCENARIOS['apply_exhaust_90'].description}")
         print(f"\nsimulator plot: {png}")
+    _truck_part(out_dir, *truck_logs)
     report_path = out_dir / "report.html"
     from airbrake_diag.report.html import render_html
     from airbrake_diag.report.load import load_report
@@ -219,3 +229,36 @@ def _print_diagnostics(daemon, windows: list[tuple[str, float, float]]) -> None:
                f"(limit {a['stroke_limit_mm']:.1f})")
         print(f"  application in {window_of(t0 + a['start_s'])}: peak {a['peak_psig']:.1f} "
               f"psig, apply {apply_t} ({a['apply_verdict']}){fit}")
+
+
+def _truck_part(out_dir: Path, commission_log: Path, fault_log: Path) -> None:
+    """A truck that is not the bench (twice the hose, a line delay, friction): commissioned on
+    its healthy log with the stroke the technician measured, then its worn push rod judged
+    against that baseline and, for comparison, on Table I alone."""
+    from airbrake_diag.cli.replay import baseline_line, chamber_lines
+    from airbrake_diag.diagnostics.commissioning import commission_frames
+    from airbrake_diag.io.baseline_file import save_baseline
+    from airbrake_diag.replay import open_frames, replay_file, vehicle_from_metadata
+
+    print(f"\na truck that is not the bench ({commission_log.name}: a longer hose, a line "
+          f"delay, push-rod friction; healthy push rod {TRUCK_STROKE_MM:g} mm):")
+    source = open_frames(commission_log)
+    vehicle = vehicle_from_metadata(source.metadata, str(commission_log))[0]
+    vehicle = dataclasses.replace(vehicle, baseline=None, baseline_path=None)
+    baseline = commission_frames(vehicle, source.frames,
+                                 {c.id: TRUCK_STROKE_MM for c in vehicle.chambers},
+                                 created_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                                 software_version=__version__)
+    path = out_dir / "truck_baseline.json"
+    save_baseline(baseline, path)
+    for cid, c in baseline.chambers.items():
+        print(f"  commissioned {cid}: dead volume {c.v_o1_m3 * 1e6:.0f} cm^3 (Table I "
+              f"{vehicle.model.chamber.v_o1_m3 * 1e6:.0f}), flow {c.flow_scale:.2f} x Table I, "
+              f"push-out {c.pushout_kpa:.1f} kPa, delay {c.delay_s * 1e3:.1f} ms -> {path}")
+    for label, ref in (("on Table I alone", None), ("against its baseline", path)):
+        summary, _, _ = replay_file(fault_log, None, vehicle, diagnostics=True, baseline=ref)
+        diag = summary.diagnostics
+        print(f"  {fault_log.name} (push rod 57 mm) {label}: {baseline_line(diag['baseline'])}")
+        for cid, e in diag["chambers"].items():
+            for line in chamber_lines(cid, e):
+                print(f"    {line}")

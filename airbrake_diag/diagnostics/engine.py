@@ -75,7 +75,7 @@ FROM_VEHICLE = object()
 
 #: Per-chamber faults that explain a model mismatch (MODEL_MISMATCH is not raised with them).
 EXPLAINING = ("LEAK", "PUSHROD_OUT_OF_ADJUSTMENT", "RESTRICTED_FLOW", "SENSOR_STALE",
-              "SENSOR_OUT_OF_RANGE", "SENSOR_STUCK")
+              "SENSOR_OUT_OF_RANGE", "SENSOR_STUCK", "MODEL_DOES_NOT_FIT")
 
 
 @dataclass(frozen=True)
@@ -354,6 +354,7 @@ class Diagnostics:
         self.catalogue = load_catalogue(self.cfg.catalogue_path or
                                         config_dir() / "faults.toml")
         self.faults = FaultManager(self.catalogue, tuple(c.id for c in vehicle.chambers))
+        self._explaining = tuple(c for c in EXPLAINING if c in self.catalogue)
         self._p_atm = vehicle.model.flow.p_atm_pa
         self._chambers = {}
         for c in vehicle.chambers:
@@ -823,7 +824,7 @@ class Diagnostics:
             hold_s=leak.hold_s if leak else None)
         self.applications.append(report)
         out.append(report)
-        if fit is not None:
+        if fit is not None and "MODEL_DOES_NOT_FIT" in self.catalogue:
             edge = self.faults.observe_application(
                 app.t_end_ns, "MODEL_DOES_NOT_FIT", cd.id, not fit_ok,
                 gate_text if not fit_ok else f"fit residual {fit.rms_kpa:.1f} kPa RMS")
@@ -928,7 +929,7 @@ class Diagnostics:
         cd.cusum = min(max(0.0, cd.cusum + est.nis - d.nis_cusum_drift),
                        2.0 * d.nis_cusum_threshold)
         condition = (cd.cusum > d.nis_cusum_threshold
-                     and not self.faults.any_active(cd.id, EXPLAINING))
+                     and not self.faults.any_active(cd.id, self._explaining))
         edge = self.faults.observe_time(est.t_ns, "MODEL_MISMATCH", cd.id, condition,
                                         f"NIS CUSUM {cd.cusum:.0f}")
         if edge is not None:
@@ -968,12 +969,15 @@ class Diagnostics:
         if cd.heard:
             return
         cd.heard = True
-        if self.faults.is_active("SENSOR_MISSING", cd.id):
+        if "SENSOR_MISSING" in self.catalogue and self.faults.is_active("SENSOR_MISSING",
+                                                                         cd.id):
             edge = self.faults.observe_time(t_ns, "SENSOR_MISSING", cd.id, False)
             if edge is not None:
                 self._edge(edge, out)
 
     def _missing(self, cd: _ChamberDiag, t_ns: int, out: list) -> None:
+        if "SENSOR_MISSING" not in self.catalogue:
+            return
         sa = cd.config.source_address
         edge = self.faults.observe_time(
             t_ns, "SENSOR_MISSING", cd.id, True,
