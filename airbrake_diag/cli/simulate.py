@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from airbrake_diag.cli import (
     add_model_arguments,
     apply_model_overrides,
@@ -33,14 +31,6 @@ from airbrake_diag.cli import (
     summary_lines,
 )
 from airbrake_diag.errors import AirbrakeDiagError
-from airbrake_diag.io import (
-    read_inputs_csv,
-    write_inputs_csv,
-    write_measured_csv,
-    write_outputs_csv,
-)
-from airbrake_diag.sim import faults
-from airbrake_diag.sim.scenarios import SCENARIOS, build_scenario
 from airbrake_diag.units import KPA_PA
 
 DEFAULT_RATE_HZ = 1000.0
@@ -120,6 +110,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     out.add_argument("--fault-chamber", metavar="ID", action="append",
                      help="with a .log/.mcap output: the chamber the faults act on (repeat "
                           "for several; 'all' for every chamber; default: the first)")
+    out.add_argument("--wheel-fault", metavar="ID:KIND=VALUE", action="append", default=[],
+                     help="whole vehicle (a .log/.mcap output): a fault on one wheel, e.g. "
+                          "drive1_left:pushrod=57mm, trailer2_right:leak=6psi/min, "
+                          "steer_left:restriction=0.5 (repeatable). A vehicle with relay "
+                          "valves or the packed contract is always simulated whole: one "
+                          "treadle valve, its relay valves and lines, every chamber")
     out.add_argument("--extra-columns", action="store_true",
                      help="append chamber_phase,supply_kPa,mass_flow_g_s,secondary_kPa")
     out.add_argument("--export-inputs", metavar="FILE.csv",
@@ -156,6 +152,18 @@ def _spec(cls, flags: tuple[_Flag, ...], args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Run ``simulate``; returns the exit status."""
+    # here, not at module level: the model (numba, scipy) must not load for `--help`
+    import numpy as np
+
+    from airbrake_diag.io import (
+        read_inputs_csv,
+        write_inputs_csv,
+        write_measured_csv,
+        write_outputs_csv,
+    )
+    from airbrake_diag.sim import faults
+    from airbrake_diag.sim.scenarios import SCENARIOS, build_scenario
+
     if args.list_scenarios:
         width = max(len(name) for name in SCENARIOS)
         for name, spec in SCENARIOS.items():
@@ -170,8 +178,10 @@ def run(args: argparse.Namespace) -> int:
     if sensor_given and args.measured is None and args.plot is None and not frames_out:
         raise AirbrakeDiagError("sensor flags need --measured FILE.csv, --plot FILE.png or "
                                 "--out FILE.log|FILE.mcap")
-    if not frames_out and (args.vehicle is not None or args.fault_chamber is not None):
-        raise AirbrakeDiagError("--vehicle and --fault-chamber apply to a .log or .mcap --out")
+    if not frames_out and (args.vehicle is not None or args.fault_chamber is not None
+                           or args.wheel_fault):
+        raise AirbrakeDiagError("--vehicle, --fault-chamber and --wheel-fault apply to a .log "
+                                "or .mcap --out")
     if frames_out and args.config is not None:
         raise AirbrakeDiagError("a .log/.mcap output simulates the vehicle's model: give "
                                 "--vehicle VEHICLE.toml (its model_config), not --config")
@@ -269,6 +279,7 @@ def _write_frames(args: argparse.Namespace, vehicle, inputs, fault_spec,
     as a candump or MCAP log; returns a description of what was written."""
     from dataclasses import replace as dc_replace
 
+    from airbrake_diag.sim import faults
     from airbrake_diag.sim.frames import FrameSchedule, simulate_frames
     from airbrake_diag.sim.sensors import SensorSpec
 
@@ -280,8 +291,22 @@ def _write_frames(args: argparse.Namespace, vehicle, inputs, fault_spec,
     if any(getattr(args, f.dest) is not None for f in SENSOR_FLAGS):
         sensor = _spec(SensorSpec, SENSOR_FLAGS, args)
     schedule = FrameSchedule()
-    sim = simulate_frames(vehicle, inputs, plant=plant, sensor=sensor, seed=fault_spec.seed,
-                          schedule=schedule)
+    whole = bool(args.wheel_fault) or bool(vehicle.relay_valves) or vehicle.contract == "packed"
+    if whole:
+        if fault_spec != faults.FaultSpec(seed=fault_spec.seed) or args.fault_chamber:
+            raise AirbrakeDiagError("a whole vehicle takes its faults per wheel: "
+                                    "--wheel-fault ID:pushrod=57mm (not the bench fault flags)")
+        from airbrake_diag.sim.vehicle_sim import simulate_vehicle
+
+        result = simulate_vehicle(vehicle, inputs, faults=args.wheel_fault, sensor=sensor,
+                                  seed=fault_spec.seed, schedule=schedule)
+        if result.bus is None:
+            raise AirbrakeDiagError(f"{vehicle.path}: no frames: {result.bus_note}")
+        sim = result.bus
+        targets = [t.split(":", 1)[0] for t in args.wheel_fault]
+    else:
+        sim = simulate_frames(vehicle, inputs, plant=plant, sensor=sensor,
+                              seed=fault_spec.seed, schedule=schedule)
     channel = vehicle.bus.channel
     frames = [f if f.channel else dc_replace(f, channel=channel) for f in sim.frames]
     kind = _frame_format(args.out)
@@ -299,7 +324,8 @@ def _write_frames(args: argparse.Namespace, vehicle, inputs, fault_spec,
     from airbrake_diag.io.mcap_log import McapLog, json_object, truth_topic
 
     extra = {"source": "simulate", "scenario": inputs.name,
-             "faults": faults.describe(fault_spec) if targets else "fault-free",
+             "faults": ("; ".join(args.wheel_fault) if whole and targets else
+                        faults.describe(fault_spec) if targets else "fault-free"),
              "fault_chambers": ",".join(targets), "seed": str(fault_spec.seed),
              "sensor": "ideal" if sensor is None else repr(sensor)}
     t_first = float(inputs.t_s[0])
