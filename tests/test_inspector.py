@@ -369,4 +369,9 @@ def test_inspector_page_of_the_live_daemon_fed_by_a_replay(tmp_path):
         hub.stop()
     assert fault[0] == "PUSHROD_OUT_OF_ADJUSTMENT" and fault[1] == "front_left"
     assert daemon.stats.frames_dropped == 0 and daemon.stats.stream_errors == 0
-    assert [e.code for e in daemon.diagnostics.edges] == ["PUSHROD_OUT_OF_ADJUSTMENT"]
+    codes = [e.code for e in daemon.diagnostics.edges]
+    # what the log holds; then, once the log has ended and the bus is quiet while the test
+    # closes the browser, the chamber's sensor is stale (the daemon ticks on a quiet bus):
+    # silence never reads as healthy
+    assert codes[0] == "PUSHROD_OUT_OF_ADJUSTMENT"
+    assert set(codes[1:]) <= {"SENSOR_STALE"}, codes
