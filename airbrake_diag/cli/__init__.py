@@ -15,14 +15,17 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from airbrake_diag.errors import AirbrakeDiagError
-from airbrake_diag.model.brake import BrakeModel, SeriesResult
-from airbrake_diag.model.params import ModelParams, load_params
-from airbrake_diag.sim.scenarios import InputSeries
 from airbrake_diag.units import KPA_PA, PSI_PA
+
+if TYPE_CHECKING:  # the model (numba, scipy) is imported where it runs: `--help` stays fast
+    import numpy as np
+
+    from airbrake_diag.model.brake import SeriesResult
+    from airbrake_diag.model.params import ModelParams
+    from airbrake_diag.sim.scenarios import InputSeries
 
 #: FMVSS 121 S5.3.3: each chamber reaches 60 psi within 0.45 s of the first movement of the
 #: service control (truck/bus/tractor, from a 100 psi reservoir).
@@ -94,6 +97,8 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load_model_params(args: argparse.Namespace) -> ModelParams:
     """Parameters from ``--config`` (or the embedded default) with the command-line overrides."""
+    from airbrake_diag.model.params import load_params
+
     return apply_model_overrides(load_params(args.config), args)
 
 
@@ -110,6 +115,8 @@ def apply_model_overrides(params: ModelParams, args: argparse.Namespace) -> Mode
 
 def run_model(params: ModelParams, inputs: InputSeries) -> SeriesResult:
     """Run a fresh model from rest at the first input time over the whole series."""
+    from airbrake_diag.model.brake import BrakeModel
+
     model = BrakeModel(params, t0_s=float(inputs.t_s[0]))
     return model.run_series(inputs.t_s, inputs.pedal_force_n, inputs.plunger_m,
                             inputs.supply_pa)
@@ -160,6 +167,8 @@ def response_times(inputs: InputSeries, result: SeriesResult, p_atm_pa: float) -
     ResponseTimes
         Crossing times are interpolated linearly between samples.
     """
+    import numpy as np
+
     t = result.t_s
     p = (result.chamber_pa - p_atm_pa) / PSI_PA
     force = np.asarray(inputs.pedal_force_n)
@@ -197,6 +206,8 @@ def response_times(inputs: InputSeries, result: SeriesResult, p_atm_pa: float) -
 def _crossing(t: np.ndarray, y: np.ndarray, level: float, start: int,
               rising: bool) -> float | None:
     """First time at or after index ``start`` that ``y`` crosses ``level`` (interpolated)."""
+    import numpy as np
+
     seg = y[start:] >= level if rising else y[start:] <= level
     hits = np.flatnonzero(seg)
     if hits.size == 0:
@@ -211,6 +222,8 @@ def _crossing(t: np.ndarray, y: np.ndarray, level: float, start: int,
 def summary_lines(name: str, inputs: InputSeries, result: SeriesResult,
                   params: ModelParams) -> list[str]:
     """A short human-readable summary of one run (peak, final, FMVSS-style timings)."""
+    import numpy as np
+
     p_atm = params.flow.p_atm_pa
     chamber_kpa = (result.chamber_pa - p_atm) / KPA_PA
     i_peak = int(np.argmax(chamber_kpa))

@@ -17,13 +17,18 @@ import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from airbrake_diag import __version__
 from airbrake_diag.cli import add_serve_arguments, positive_float, start_sinks
 from airbrake_diag.cli._bus_args import add_bus_arguments, check_bus_opens, choose_bus
-from airbrake_diag.daemon import Daemon, open_bus
 from airbrake_diag.errors import AirbrakeDiagError
-from airbrake_diag.vehicle import DEFAULT_VEHICLE, load_vehicle
+
+if TYPE_CHECKING:  # the daemon and vehicle (numba, scipy, cantools) load in run(): fast --help
+    from airbrake_diag.daemon import Daemon
+
+#: :data:`airbrake_diag.vehicle.DEFAULT_VEHICLE` (not imported here: it loads the model).
+DEFAULT_VEHICLE = "vehicle_bench.toml"
 
 #: ``{time}`` in ``--log`` becomes the start time in UTC, so that a restart never overwrites.
 TIME_PLACEHOLDER = "{time}"
@@ -146,6 +151,9 @@ def log_path(template: str, started: datetime) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Run the daemon until a signal or ``--duration``; returns the exit status."""
+    from airbrake_diag.daemon import Daemon, open_bus
+    from airbrake_diag.vehicle import load_vehicle
+
     vehicle = load_vehicle(args.config)
     choice = choose_bus(args, vehicle.bus)
     bus = choice.config
