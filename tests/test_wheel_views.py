@@ -264,3 +264,34 @@ def test_inspector_page_shows_every_wheel_of_the_vehicle(whole_vehicle):
     out = os.environ.get("AIRBRAKE_INSPECTOR_VEHICLE_PNG")
     if out:
         Path(out).write_bytes(png)
+
+
+def test_hello_and_status_messages_of_a_live_hub():
+    """A hub given the bench vehicle: hello says its baseline and that its one chamber is
+    silent until heard; a client subscribed to status is told when it is heard and when a
+    fault turns it red; set_baseline changes what the next hello says."""
+    from airbrake_diag.diagnostics.baseline import uncommissioned
+    from tests.test_stream_hub import chamber, edge, open_client, receive, receive_until
+
+    with StreamHub("127.0.0.1", 0, vehicle=load_vehicle(None), ping_interval_s=None) as hub:
+        with open_client(hub.url) as ws:
+            hello = receive(ws)
+            assert hello["minor_version"] == 1
+            assert hello["baseline"]["status"] == "commissioned"
+            assert hello["status"]["chambers"]["front_left"]["status"] == "silent"
+            ws.send('{"type":"subscribe","kinds":["fault","status"]}')
+            assert receive_until(ws, "hello")["kinds"] == ["fault", "status"]
+            hub.publish(chamber(1_000_000_000))
+            heard = receive_until(ws, "status")
+            assert heard["chambers"]["front_left"]["status"] == "not_assessed"
+            assert heard["chambers"]["front_left"]["heard"] is True
+            hub.publish(edge(2_000_000_000))
+            assert receive_until(ws, "fault")["code"] == "PUSHROD_OUT_OF_ADJUSTMENT"
+            red = receive_until(ws, "status")
+            assert red["t_s"] == 2.0 and red["chambers"]["front_left"]["status"] == "fault"
+        hub.set_baseline(uncommissioned())
+        with open_client(hub.url) as ws:
+            hello = receive(ws)
+            assert hello["baseline"]["status"] == "uncommissioned"
+            assert hello["status"]["chambers"]["front_left"]["active_faults"] == [
+                "PUSHROD_OUT_OF_ADJUSTMENT"]

@@ -390,6 +390,12 @@ class StreamHub:
                 return False
         return True
 
+    def set_baseline(self, baseline: dict | None) -> None:
+        """Say another baseline from now on (``Baseline.describe()``, e.g. after ``run
+        --commission`` has learned one; or the ``uncommissioned`` note): the next ``hello``
+        carries it. Safe from any thread (one attribute assignment)."""
+        self._baseline = None if baseline is None else dict(baseline)
+
     def publish_many(self, records: Iterable[Any]) -> int:
         """:meth:`publish` each of ``records`` (a pipeline step's list); returns how many
         were taken."""
