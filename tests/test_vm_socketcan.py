@@ -236,6 +236,34 @@ def kill9_run(vm_work, play_log, numba_cache):
     return _boot(vm_work, "kill9", "kill9", play_log, numba_cache, KILL_AT_S=KILL_AT_S)
 
 
+#: A rival NAME lower than any arbitrary-address-capable one (bit 63 clear): it wins our
+#: address. 8 data bytes, little-endian (identity 7, manufacturer 1, function 62).
+RIVAL_NAME = (7 | 1 << 21 | 62 << 40 | 1 << 60).to_bytes(8, "little").hex().upper()
+
+
+@pytest.fixture(scope="module")
+def dm1_run(vm_work, play_log, numba_cache):
+    """``run`` with DM1 on (a copy of the bench config with dm1_broadcast = true)."""
+    from airbrake_diag.vehicle import config_dir, load_vehicle
+
+    configs = vm_work / "dm1_configs"
+    if configs.exists():
+        shutil.rmtree(configs)
+    shutil.copytree(config_dir(), configs)
+    bench = configs / "vehicle_bench.toml"
+    text = bench.read_text()
+    assert "dm1_broadcast = false" in text
+    bench.write_text(text.replace("dm1_broadcast = false", "dm1_broadcast = true", 1))
+    sa = load_vehicle(bench).diagnostics.dm1_source_address
+    # 0.3 s of frames start the diagnostics clock (DM1 then goes out at 1 Hz); a short log
+    # keeps the emulated daemon's backlog, and so its drain at SIGTERM, short
+    short = vm_work / "dm1_play.log"
+    short.write_text("".join(play_log.read_text().splitlines(keepends=True)[:900]))
+    run = _boot(vm_work, "dm1", "dm1", short, numba_cache, DAEMON_ARGS=f"--config {bench}",
+                DM1_SA=f"{sa:02X}", RIVAL_NAME=RIVAL_NAME)
+    return run, sa
+
+
 # ---------------------------------------------------------------- the harness alone
 def test_harness_canplayer_reaches_candump(witness_run, harness_log):
     """vcan0 in the VM carries exactly what canplayer plays (no daemon involved)."""
@@ -404,3 +432,38 @@ def test_daemon_kill9_then_recover(kill9_run, play_log, vm_work):
     assert growth, f"daemon.mcap never grew before the kill: {sizes[:5]}..."
     print(f"kill -9 at {KILL_AT_S} s into playback: {len(before)} frames on disk 1 s before, "
           f"{len(frames)} recovered of {len(witness)} played; {proc.stdout.strip()}")
+
+
+# ---------------------------------------------------------------- J1939-81 address claim
+def test_daemon_claims_its_address_before_dm1_and_moves_for_a_lower_name(dm1_run):
+    """candump, from before the daemon started: our Address Claimed (NAME with function 138)
+    precedes our first DM1; after a rival claims our address with a lower NAME (cansend), we
+    claim an arbitrary address, send nothing more from the old one, and DM1 comes from the
+    new one."""
+    run, sa = dm1_run
+    assert_vm_ok(run)
+    assert "no_move" not in run.status, run.describe()
+    assert run.status.get("daemon_exit") == "0", run.describe()
+    bus = parse_candump(run.results / "candump.log")
+    claim = 0x18EEFF00 | sa
+    dm1 = 0x18FECA00 | sa
+    ours = [k for k, (_, i, _) in enumerate(bus) if i & 0xFF == sa]
+    first = ours[0]
+    assert bus[first][1] == claim, f"first frame from 0x{sa:02X}: 0x{bus[first][1]:08X}"
+    name = int.from_bytes(bus[first][2], "little")
+    assert (name >> 40) & 0xFF == 138 and name >> 63 == 1   # Brake Stroke Alert, arbitrary
+    first_dm1 = next(k for k, (_, i, _) in enumerate(bus) if i == dm1)
+    assert first < first_dm1
+    rival = next(k for k, (_, i, d) in enumerate(bus)
+                 if i == claim and d == bytes.fromhex(RIVAL_NAME))
+    moved = next(k for k, (_, i, d) in enumerate(bus) if k > rival and i >> 8 == 0x18EEFF
+                 and d == bus[first][2])
+    new_sa = bus[moved][1] & 0xFF
+    assert 128 <= new_sa <= 247, hex(new_sa)
+    assert all(i & 0xFF != sa for _, i, d in bus[moved + 1:]), "still sending from the old SA"
+    new_dm1 = next(k for k, (_, i, _) in enumerate(bus) if i == 0x18FECA00 | new_sa)
+    assert new_dm1 > moved
+    err = (run.results / "daemon.stderr").read_text()
+    assert "address_lost [j1939]" in err, err
+    print(f"address claim at frame {first}, first DM1 at {first_dm1}; rival at {rival}, "
+          f"moved to 0x{new_sa:02X} at {moved}, DM1 from it at {new_dm1}")

@@ -17,6 +17,10 @@
 #   term     daemon runs; canplayer plays PLAY_LOG; wait until the daemon has received every
 #            frame (its sd_notify STATUS); SIGTERM; wait for its exit
 #   kill9    daemon runs; canplayer plays PLAY_LOG; kill -9 the daemon KILL_AT_S into playback
+#   dm1      candump from before the daemon starts (DAEMON_ARGS: a config with DM1 on);
+#            canplayer plays PLAY_LOG; once a DM1 from DM1_SA is on the bus, cansend claims
+#            DM1_SA for a NAME (RIVAL_NAME, 16 hex digits of the 8 data bytes) lower than ours;
+#            wait until a DM1 comes from another address (ours moved), then SIGTERM
 #
 # Other guest.env settings: PLAY_LOG, AIRBRAKE (the airbrake-diag script), VENV_PY, VM_DIR,
 # NUMBA_CACHE_DIR, NUMBA_CPU_NAME; optional READY_TIMEOUT_S, DRAIN_TIMEOUT_S, STOP_TIMEOUT_S,
@@ -131,6 +135,8 @@ LISTENER=$!
 for _ in $(seq 1 240); do grep -q LISTENING "$R/notify.log" 2>/dev/null && break; sleep 0.5; done
 grep -q LISTENING "$R/notify.log" || fail "notify listener did not start"
 
+# dm1: the witness must see the address claim, which goes out as soon as the bus opens
+[ "$MODE" = dm1 ] && start_witness
 status daemon_start "$(now)"
 log "starting: $AIRBRAKE run --interface socketcan --channel vcan0 --log $R/daemon.mcap"
 # shellcheck disable=SC2086  # DAEMON_ARGS: extra words on purpose
@@ -152,6 +158,39 @@ log "daemon ready after $((SECONDS - t0)) s"
 received() {  # frames received by the daemon, from its last STATUS line
     grep -o "[0-9]* frames, [0-9]* dropped" "$R/notify.log" | tail -n 1 | cut -d' ' -f1
 }
+
+if [ "$MODE" = dm1 ]; then
+    SA=${DM1_SA:?dm1 mode needs DM1_SA (two hex digits)}
+    play   # the frames start the daemon's diagnostics clock: DM1 then goes out at 1 Hz
+    t0=$SECONDS
+    until grep -q " 18FECA$SA#" "$R/candump.log"; do
+        [ $((SECONDS - t0)) -ge "$DRAIN_TIMEOUT_S" ] && fail "no DM1 from $SA on the bus"
+        sleep 0.5
+    done
+    status first_dm1_seen "$(now)"
+    cansend vcan0 "18EEFF$SA#${RIVAL_NAME:?}" || fail "cansend rival claim"
+    status rival_claim "$(now)"
+    log "rival claimed $SA"
+    t0=$SECONDS
+    until grep -E " 18FECA[0-9A-F]{2}#" "$R/candump.log" | grep -qv " 18FECA$SA#"; do
+        [ $((SECONDS - t0)) -ge "$DRAIN_TIMEOUT_S" ] && { status no_move 1; break; }
+        sleep 0.5
+    done
+    sleep 2   # a DM1 or two from the new address
+    status moved_seen "$(now)"
+    # the daemon first: it sends DM1 every second, so candump's file would never stop growing
+    kill -TERM "$DAEMON"
+    t0=$SECONDS
+    while kill -0 "$DAEMON" 2>/dev/null; do
+        [ $((SECONDS - t0)) -ge "$STOP_TIMEOUT_S" ] && { status stop_timeout 1; kill -9 "$DAEMON"; break; }
+        sleep 0.5
+    done
+    wait "$DAEMON"
+    status daemon_exit "$?"
+    stop_witness
+    kill "$LISTENER" 2>/dev/null
+    finish ok
+fi
 
 start_witness
 if [ "$MODE" = kill9 ]; then
