@@ -321,3 +321,16 @@ def test_a_contending_claim_is_answered_while_the_pipeline_is_seconds_behind(liv
     behind = 1000 - daemon.stats.frames_processed
     print(f"\nmoved {took:.3f} s after the rival's claim, the pipeline {behind} frames behind")
     assert behind > 0          # the backlog was real when the node had already moved
+
+
+def test_a_configured_preferred_address_wins_over_the_dm1_source_address(tmp_path):
+    path = tmp_path / "node.toml"
+    path.write_text("[address]\npreferred = 0x30\narbitrary_first = 0x90\n"
+                    "arbitrary_last = 0x91\n")
+    cfg = load_node_config(path)
+    node = J1939Node(cfg, preferred_address=0x2B)
+    assert pf_sa(node.start(0)[0]) == (AC_PF, 0x30)
+    assert pf_sa(node.on_frame(1, *claim(0x30, 1))[0]) == (AC_PF, 0x90)
+    path.write_text("[address]\npreferred = 254\n")
+    with pytest.raises(ConfigError, match="254"):
+        load_node_config(path)
