@@ -522,7 +522,7 @@ class StreamHub:
     def _status_changed(self, changed: bool) -> None:
         """A chamber's state (or the unconfigured sources) changed: a ``status`` message to
         the clients that subscribed to it."""
-        if changed and self._clients:
+        if changed and any(_STATUS in c.kinds for c in self._clients):
             self._fan_out(_STATUS, encode(self._status.message()))
 
     def _fan_out(self, kind: str, text: str) -> None:
