@@ -6,6 +6,10 @@ and is described in ``docs/stream.md``. Every message is a JSON object with ``ty
 clock of the records: ``t_ns`` integer nanoseconds and ``t_s`` the same in seconds; pressures
 kPa gauge. A number that is not finite (NaN, inf) is sent as ``null``: strict JSON has neither.
 
+Every configured chamber's state (ok, warning, fault, not assessed, silent) is tracked from
+what the stream carries by :class:`ChamberStatusTracker` (the ``status`` kind and
+``hello.status``, minor version :data:`STREAM_MINOR_VERSION`).
+
 Samples are decimated by frame time (:class:`SampleDecimator`), never by wall time, so that a
 replay streams the same samples as the live run it came from.
 """
