@@ -344,9 +344,10 @@ class StreamHub:
         ``ChamberEstimate`` when it is due by frame time and a client is connected; an
         ``Estimate`` is kept and sent with its chamber's next sample; a chamber's first
         ``ChamberEstimate`` and an ``unconfigured_source`` ``HealthEvent`` update the chamber
-        states (``status`` messages, ``hello.status``). Anything else is ignored. Returns whether the record was taken (False: not a stream record,
-        decimated, nobody listening, the hub not running, or the ingress full, which is
-        counted and warned about).
+        states (``status`` messages, ``hello.status``). Anything else is ignored. Returns
+        whether the record was taken (False: not a stream record, decimated, nobody
+        listening, the hub not running, or the ingress full, which is counted and warned
+        about).
         """
         kind = type(record)
         if kind is ChamberEstimate:
