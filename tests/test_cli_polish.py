@@ -51,3 +51,66 @@ def test_run_help_names_the_default_vehicle_config(capsys):
 
     assert main(["run", "--help"]) == 0
     assert f"configs/{DEFAULT_VEHICLE}" in " ".join(capsys.readouterr().out.split())
+
+
+# ------------------------------------------------------------------ replay --fail-on, --summary
+def _main(argv, capsys):
+    from airbrake_diag.cli.main import main
+
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_fail_on_red_exits_4_and_summary_dash_is_json_alone_on_stdout(tmp_path, monkeypatch,
+                                                                       capsys):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = _main(["replay", LOGS / "pushrod_50mm.mcap", "--summary", "-",
+                            "--fail-on", "red"], capsys)
+    assert code == 4, err
+    doc = json.loads(out)  # stdout is the JSON document and nothing else
+    assert doc["frames"] > 0
+    active = [f for f in doc["faults"] if f["cleared_at_s"] is None]
+    assert [(f["code"], f["severity"]) for f in active] == [("PUSHROD_OUT_OF_ADJUSTMENT", "red")]
+    # the human lines went to stderr, with the reason for the exit status
+    assert "replay: " in err and "fault PUSHROD_OUT_OF_ADJUSTMENT" in err
+    assert "--fail-on red" in err and "exit 4" in err
+    assert list(tmp_path.iterdir()) == []  # no file named '-', no MCAP without --out
+
+
+def test_fail_on_amber_also_fails_on_red(tmp_path, capsys):
+    code, out, err = _main(["replay", LOGS / "pushrod_50mm.mcap", "--summary",
+                            tmp_path / "s.json", "--fail-on", "amber", "--quiet-faults"],
+                           capsys)
+    assert code == 4, err
+    assert "PUSHROD_OUT_OF_ADJUSTMENT front_left (red)" in err
+    assert f"summary: {tmp_path / 's.json'}" in out
+
+
+def test_summary_without_out_runs_the_diagnostics_only(tmp_path, capsys):
+    summary = tmp_path / "s.json"
+    code, out, err = _main(["replay", LOGS / "fault_free_90.mcap", "--summary", summary,
+                            "--fail-on", "amber"], capsys)
+    assert code == 0, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.json"]  # no log written
+    doc = json.loads(summary.read_text())
+    assert doc["faults"] == [] and doc["applications"]
+    assert "faults: none" in out and "wrote" not in out
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["--fail-on", "red", "--no-diagnostics", "--out", "x.mcap"], "--fail-on needs"),
+    ([], "--summary S.json"),
+])
+def test_replay_usage_errors(tmp_path, monkeypatch, capsys, argv, expected):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = _main(["replay", LOGS / "fault_free_90.mcap", *argv], capsys)
+    assert code == 2
+    assert expected in err and len(err.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_fail_on_is_in_the_exit_status_epilog(capsys):
+    code, out, _ = _main(["--help"], capsys)
+    assert code == 0
+    assert "4 `replay --fail-on red|amber`" in " ".join(out.split())

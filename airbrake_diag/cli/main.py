@@ -33,6 +33,9 @@ EXIT_ERROR = 2
 #: Exit status of an output error: the output cannot be written (a directory, a missing or
 #: read-only directory, a device node, no permission, a full disk).
 EXIT_OUTPUT = 3
+#: Exit status of ``replay --fail-on red|amber``: the log ends with a fault of that severity
+#: (or worse) active; everything was written as without the flag.
+EXIT_FAULT = 4
 #: Exit status after an interrupt (SIGINT, Ctrl-C): 128 + 2, as the shells report it.
 EXIT_INTERRUPTED = 130
 #: Every exit status and what it means (the ``--help`` epilog and docs/reliability.md).
@@ -42,6 +45,8 @@ EXIT_STATUSES = {
     EXIT_ERROR: "usage, input file or config error (one line names the file and the fix)",
     EXIT_OUTPUT: "output error: cannot write the output (directory, permission, device "
                  "node, disk full); a partial output is removed (`run`: kept for `recover`)",
+    EXIT_FAULT: "`replay --fail-on red|amber`: a fault of that severity or worse is active "
+                "at the end of the log",
     EXIT_INTERRUPTED: "interrupted (Ctrl-C / SIGINT); a partial output is removed",
 }
 #: Where bugs are reported.

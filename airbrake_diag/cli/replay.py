@@ -14,10 +14,13 @@ import time
 
 from airbrake_diag.cli import add_serve_arguments, start_sinks
 from airbrake_diag.cli._bus_args import add_bus_arguments
+from airbrake_diag.cli.main import EXIT_FAULT
 from airbrake_diag.errors import AirbrakeDiagError
 
 #: The progress bar is redrawn at most this often [s].
 PROGRESS_REDRAW_S = 0.2
+#: ``--fail-on`` severities, mildest first (the fault catalogue's, configs/faults.toml).
+FAIL_ON = ("amber", "red")
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -35,8 +38,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                              "reads (Vector ASC/BLF, PEAK TRC, python-can CSV/SQLite, MF4 "
                              "with asammdf), told apart by content")
     parser.add_argument("--out", metavar="OUT.mcap",
-                        help="MCAP log to write (required unless --to-bus); OUT.asc, .blf, "
-                             ".csv, .trc or .log (candump) writes the raw frames only")
+                        help="MCAP log to write (required unless --summary or --to-bus); "
+                             "OUT.asc, .blf, .csv, .trc or .log (candump) writes the raw "
+                             "frames only")
     parser.add_argument("--config", metavar="VEHICLE.toml",
                         help="vehicle config (default: the one stored in an MCAP log, else "
                              "configs/vehicle_bench.toml)")
@@ -47,7 +51,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--realtime", action="store_true",
                         help="pace the frames by their timestamps")
     parser.add_argument("--summary", metavar="OUT.json",
-                        help="write faults, applications and per-chamber estimates as JSON")
+                        help="write faults, applications and per-chamber estimates as JSON; "
+                             "'-' writes it to stdout (the other lines then go to stderr); "
+                             "without --out only the diagnostics run (no log is written)")
+    parser.add_argument("--fail-on", choices=FAIL_ON, metavar="red|amber",
+                        help=f"exit {EXIT_FAULT} when a fault of this severity or worse "
+                             f"(amber < red) is still active at the end of the log")
     parser.add_argument("--no-diagnostics", action="store_true",
                         help="run decoding and the lockstep model only (no EKF, applications "
                              "or faults)")
@@ -136,8 +145,12 @@ def run(args: argparse.Namespace) -> int:
     from airbrake_diag.replay import replay_file
     from airbrake_diag.vehicle import load_vehicle
 
-    if args.out is None and not args.to_bus:
-        raise AirbrakeDiagError("--out OUT.mcap is required (or --to-bus)")
+    if args.out is None and not args.to_bus and args.summary is None:
+        raise AirbrakeDiagError("--out OUT.mcap is required (or --summary S.json, or --to-bus)")
+    if args.fail_on is not None and args.no_diagnostics:
+        raise AirbrakeDiagError("--fail-on needs the diagnostics stage (drop --no-diagnostics)")
+    # `--summary -`: the JSON alone on stdout, every other line on stderr
+    human = sys.stderr if args.summary == "-" else sys.stdout
     bus_flags = [name for name, given in (
         ("--channel", args.channel is not None), ("--interface", args.interface is not None),
         ("--bus-option", bool(args.bus_options)), ("--fast", args.fast),
@@ -154,10 +167,10 @@ def run(args: argparse.Namespace) -> int:
         bus = _open_router(args, vehicle)
     if args.summary is not None and args.no_diagnostics:
         raise AirbrakeDiagError("--summary needs the diagnostics stage (drop --no-diagnostics)")
-    printer = None if args.quiet_faults else EdgePrinter(sys.stdout, bar)
+    printer = None if args.quiet_faults else EdgePrinter(human, bar)
     live = start_sinks(args, vehicle or (lambda: _vehicle_of(args.input)))
     for url in live.urls:
-        print(url, flush=True)
+        print(url, file=human, flush=True)
     try:
         summary, source, used = replay_file(args.input, args.out, vehicle,
                                             realtime=args.realtime or (
@@ -192,17 +205,36 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
     if vehicle is None:
         where = "stored in the log" if used.path.endswith("#vehicle_config") else "default"
-        print(f"vehicle ({where}): {used.name}")
-    print(summary_line(summary, args.out))
+        print(f"vehicle ({where}): {used.name}", file=human)
+    print(summary_line(summary, args.out), file=human)
     if bus is not None and bus.skipped:
-        print(f"not sent: {bus.skipped} frames logged on channels --map does not name")
+        print(f"not sent: {bus.skipped} frames logged on channels --map does not name",
+              file=human)
     if summary.diagnostics is not None:
         for line in diagnostics_lines(summary.diagnostics):
-            print(line)
-        if args.summary is not None:
+            print(line, file=human)
+        if args.summary == "-":
+            write_summary_json(sys.stdout, summary, args.input)
+        elif args.summary is not None:
             write_summary_json(args.summary, summary, args.input)
-            print(f"summary: {args.summary}")
+            print(f"summary: {args.summary}", file=human)
+    if args.fail_on is not None:
+        failing = failing_faults(summary.diagnostics, args.fail_on)
+        if failing:
+            names = ", ".join(f"{f['code']}{' ' + f['chamber'] if f['chamber'] else ''} "
+                              f"({f['severity']})" for f in failing)
+            print(f"airbrake-diag replay: --fail-on {args.fail_on}: active at the end of the "
+                  f"log: {names}: exit {EXIT_FAULT}", file=sys.stderr)
+            return EXIT_FAULT
     return 0
+
+
+def failing_faults(diag: dict, fail_on: str) -> list[dict]:
+    """The faults of the diagnostics summary ``diag`` still active at the end of the log
+    whose severity is ``fail_on`` or worse (:data:`FAIL_ON` order)."""
+    worst = FAIL_ON.index(fail_on)
+    return [f for f in diag["faults"] if f["cleared_at_s"] is None
+            and f["severity"] in FAIL_ON and FAIL_ON.index(f["severity"]) >= worst]
 
 
 class EdgePrinter:
@@ -295,12 +327,18 @@ def chamber_lines(cid: str, e: dict) -> list[str]:
     return out
 
 
-def write_summary_json(path: str, summary, source: str) -> None:
-    """The ``--summary`` file: faults, applications, per-chamber estimates and the run."""
+def write_summary_json(path, summary, source: str) -> None:
+    """The ``--summary`` file: faults, applications, per-chamber estimates and the run.
+    ``path``: a file name, or an open text stream (``--summary -``: stdout)."""
     import json
 
     doc = {"source": str(source), "frames": summary.frames,
            "duration_s": summary.duration_s, **summary.diagnostics}
+    if not isinstance(path, str):
+        json.dump(doc, path, indent=2, allow_nan=False, default=_nan_free)
+        path.write("\n")
+        path.flush()
+        return
     try:
         with open(path, "w") as f:
             json.dump(doc, f, indent=2, allow_nan=False, default=_nan_free)
