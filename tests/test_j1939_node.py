@@ -247,6 +247,12 @@ def test_the_daemon_claims_before_its_first_dm1_and_moves_for_a_lower_name(live)
     wait_for(lambda: any(p == 0xFECA and s == sa for p, s, _ in peer.messages()[before:]),
              "the DM1 answering a Request")
 
+    # asked who is there (Request for Address Claimed, to global), we claim again
+    before = len(peer.messages())
+    peer.ecu.send_pgn(0, REQUEST_PF, 0xFF, 6, 0xF9, [0x00, 0xEE, 0x00])
+    wait_for(lambda: any(p == 0xEE00 and s == sa for p, s, _ in peer.messages()[before:]),
+             "our Address Claimed answering a Request")
+
     # a can-j1939 controller application claims our address with a lower NAME (single-
     # address capable: bit 63 clear)
     rival = j1939.ControllerApplication(
