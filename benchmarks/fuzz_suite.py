@@ -8,6 +8,8 @@ and the bounds (the prose lives here, so that one command regenerates the whole 
 
     .venv/bin/python benchmarks/fuzz_suite.py                 # ~3-5 min here; writes the doc
     .venv/bin/python benchmarks/fuzz_suite.py --examples 200  # a quicker look
+    .venv/bin/python benchmarks/fuzz_suite.py --from-json docs/reliability-fuzz.json
+                                   # re-render: the saved fuzz counts, fresh measurements
     AIRBRAKE_FUZZ_EXAMPLES=1000 .venv/bin/python -m pytest tests/test_fuzz_suite.py  # same run,
                                                                  # no doc
 
@@ -29,7 +31,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from airbrake_diag.cli.main import EXIT_STATUSES  # noqa: E402 - after the path
+
 DOC = ROOT / "docs" / "reliability.md"
+#: The counts of the last long run, kept beside the page (``--from-json`` re-renders it).
+COUNTS_JSON = ROOT / "docs" / "reliability-fuzz.json"
 
 TARGETS = {
     "candump_line": "candump line parser (text, hostile lines: 6000-digit seconds, ids to "
@@ -60,35 +67,51 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--examples", type=int, default=1000,
                     help="examples per unit-weight target (default 1000: >= 100,000 inputs)")
     ap.add_argument("--out", type=Path, default=DOC, help="the page to write")
+    ap.add_argument("--counts", type=Path, default=COUNTS_JSON,
+                    help="where the fuzz counts are saved (JSON)")
+    ap.add_argument("--from-json", type=Path, metavar="COUNTS.json",
+                    help="do not fuzz: render the counts saved by an earlier run")
     args = ap.parse_args(argv)
 
-    with tempfile.TemporaryDirectory() as tmp:
-        report = Path(tmp) / "fuzz.json"
-        env = dict(os.environ, AIRBRAKE_FUZZ_EXAMPLES=str(args.examples),
-                   AIRBRAKE_FUZZ_REPORT=str(report))
-        t0 = time.monotonic()
-        fuzz = run([sys.executable, "-m", "pytest", "tests/test_fuzz_suite.py", "-q",
-                    "-p", "no:cacheprovider", "--timeout=3000"], env, 3600)
-        fuzz_s = time.monotonic() - t0
-        print(fuzz.stdout[-2000:], fuzz.stderr[-2000:])
-        counts = json.loads(report.read_text()) if report.exists() else {}
-    if fuzz.returncode != 0:
-        print("fuzz suite FAILED: docs/reliability.md not written", file=sys.stderr)
-        return 1
+    if args.from_json is not None:
+        saved = json.loads(args.from_json.read_text())
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            report = Path(tmp) / "fuzz.json"
+            env = dict(os.environ, AIRBRAKE_FUZZ_EXAMPLES=str(args.examples),
+                       AIRBRAKE_FUZZ_REPORT=str(report))
+            t0 = time.monotonic()
+            cpu0 = os.times()
+            fuzz = run([sys.executable, "-m", "pytest", "tests/test_fuzz_suite.py", "-q",
+                        "-p", "no:cacheprovider", "--timeout=3000"], env, 3600)
+            cpu1 = os.times()
+            print(fuzz.stdout[-2000:], fuzz.stderr[-2000:])
+            counts = json.loads(report.read_text()) if report.exists() else {}
+        if fuzz.returncode != 0:
+            print("fuzz suite FAILED: docs/reliability.md not written", file=sys.stderr)
+            return 1
+        saved = {"examples": args.examples, "wall_s": time.monotonic() - t0,
+                 "cpu_s": (cpu1.children_user + cpu1.children_system
+                           - cpu0.children_user - cpu0.children_system),
+                 "load_average": os.getloadavg()[0],
+                 "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"), "counts": counts}
+        args.counts.write_text(json.dumps(saved, indent=1, sort_keys=True) + "\n")
+    counts = saved["counts"]
 
     env = dict(os.environ)
     meas = run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider",
                 "tests/test_hardening_stream.py::"
                 "test_hub_memory_stays_bounded_under_a_20_s_subscribe_flood",
                 "tests/test_hardening_daemon.py::"
-                "test_a_hung_recv_stops_the_watchdog_says_why_and_stop_is_bounded_with_a_valid_log"],
+                "test_a_hung_recv_stops_the_watchdog_says_why_and_stop_is_bounded_with_a_valid_log"
+                ],
                env, 900)
     if meas.returncode != 0:
         print(meas.stdout[-3000:], meas.stderr[-2000:])
         print("measurement tests FAILED: docs/reliability.md not written", file=sys.stderr)
         return 1
-    floods = re.findall(r"^subscribe flood .*$", meas.stdout, re.M)
-    stops = re.findall(r"^stop with a hung recv .*$", meas.stdout, re.M)
+    floods = re.findall(r"subscribe flood .*$", meas.stdout, re.M)
+    stops = re.findall(r"stop with a hung recv .*$", meas.stdout, re.M)
 
     total = sum(c.get("inputs", 0) for c in counts.values())
     rows = []
@@ -100,12 +123,17 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(f"| {what} | {c.get('inputs', 0):,} | {c.get('faults_survived', 0):,} | "
                     f"{frames} |")
     lost_all = sum(c.get("frames_lost", 0) for c in counts.values())
+    cpu = saved.get("cpu_s")
     text = PAGE.format(
-        date=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        machine=f"{platform.machine()}, {os.cpu_count()} cores (shared), Python "
+        date=saved["date"],
+        machine=f"{platform.machine()}, {os.cpu_count()} cores shared with other jobs (load "
+                f"average {saved.get('load_average', 0):.0f}), Python "
                 f"{platform.python_version()}",
-        examples=args.examples, total=f"{total:,}", minutes=f"{fuzz_s / 60:.1f}",
+        examples=saved["examples"], total=f"{total:,}",
+        minutes=f"{saved['wall_s'] / 60:.1f}" + (f" ({cpu / 60:.1f} min of CPU)" if cpu
+                                                 else ""),
         rows="\n".join(rows), lost=lost_all,
+        exits="\n".join(f"| {k} | {v} |" for k, v in EXIT_STATUSES.items()),
         floods="\n".join(f"- {line}" for line in floods) or "- (not measured)",
         stops="\n".join(f"- {line}" for line in stops) or "- (not measured)")
     args.out.write_text(text)
@@ -118,7 +146,8 @@ PAGE = """\
 
 What airbrake-diag does with bad input, bad output paths, hostile clients and hung drivers
 (issue 11), and the figures of the last long fuzz run. Regenerated by
-`.venv/bin/python benchmarks/fuzz_suite.py` (last run {date}; {machine}).
+`.venv/bin/python benchmarks/fuzz_suite.py` (last fuzz run {date}; {machine}; its counts are
+in `docs/reliability-fuzz.json`).
 
 ## One error path: exit statuses
 
@@ -128,11 +157,12 @@ a traceback appears only for a real bug, followed by a line asking to report it.
 
 | status | meaning |
 |---|---|
-| 0 | success |
-| 1 | a bug (traceback + "please report it"), or `run` stopped on a failure it could not survive |
-| 2 | usage, input file or config error: a bad, empty or blank input file, a malformed row or line, a config that does not load |
-| 3 | output error: the output is a directory, in a missing or unwritable directory, a device node or a FIFO (refused, never replaced or written into), or the disk is full (or a quota or `ulimit -f` is hit) |
-| 130 | interrupted (Ctrl-C, SIGINT) |
+{exits}
+
+Input errors (2): a bad, empty or blank input file, a malformed row or line, a config that
+does not load. Output errors (3): the output is a directory, in a missing or unwritable
+directory, a device node or a FIFO (refused: never replaced or written into), or the disk is
+full (or a quota or `ulimit -f` is hit). The statuses are also in `airbrake-diag --help`.
 
 Outputs are complete-and-valid or absent: `replay`, `recover` and `report` write to a
 temporary file beside the target and rename it over the target only when it is complete
@@ -191,8 +221,9 @@ page's command (`--examples {examples}`), or the same suite with
 `AIRBRAKE_FUZZ_EXAMPLES={examples} .venv/bin/python -m pytest tests/test_fuzz_suite.py`.
 Each target passes only if every input ends in a valid result or the documented error
 (`CandumpLineError`, `LogFormatError`, `InputDataError`, `ConfigError`, a close code) and,
-for frame input, every valid frame is in the output. "Faults survived": inputs that were
-refused or had parts rejected, cleanly.
+for frame input, every valid frame is in the output. "Faults survived": hostile inputs that
+were refused or rejected cleanly; for the file reader and replay, counted per rejected line
+or frame (an input holds several).
 
 Last long run: **{total} generated inputs in {minutes} min, zero tracebacks, {lost} valid
 frames lost.**
