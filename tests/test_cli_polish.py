@@ -114,3 +114,54 @@ def test_fail_on_is_in_the_exit_status_epilog(capsys):
     code, out, _ = _main(["--help"], capsys)
     assert code == 0
     assert "4 `replay --fail-on red|amber`" in " ".join(out.split())
+
+
+# ------------------------------------------------------------------ alerts: ISO times, US units
+#: 2023-11-14T22:13:20Z, the simulator's (and a real bus's) kind of clock: epoch nanoseconds.
+T0_NS = 1_700_000_000_000_000_000
+
+
+def test_alerts_prints_iso_utc_times_and_us_units_next_to_si(capsys):
+    from test_stream_alerts import (
+        application,
+        chamber,
+        edge,
+        estimate,
+        run_cli_in_thread,
+        subscribed_clients,
+        wait_for,
+    )
+
+    from airbrake_diag.stream import StreamHub
+
+    hub = StreamHub(port=0, chambers=("front_left",), ping_interval_s=None)
+    hub.start()
+    try:
+        hub.publish(edge(t_ns=T0_NS + 1_000_000_000, detail="stroke 55.1 mm, limit 50.8 mm"))
+        th, result = run_cli_in_thread(["alerts", "--url", hub.url, "--samples",
+                                        "--count", "3"])
+        wait_for(lambda: subscribed_clients(hub, ["application", "fault", "sample"]),
+                 timeout=30, what="the CLI")
+        hub.publish(application(t_start_ns=T0_NS + 2_000_000_000,
+                                t_release_ns=T0_NS + 3_000_000_000,
+                                t_end_ns=T0_NS + 3_600_000_000))
+        hub.publish(estimate(T0_NS + 3_700_000_000))  # sent with the chamber's next sample
+        hub.publish(chamber(T0_NS + 3_700_000_000))
+        hub.publish(edge(raised=False, t_ns=T0_NS + 61_234_999_999, detail=""))
+        th.join(60)
+    finally:
+        hub.stop()
+    assert result["rc"] == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4, lines
+    active, app, sample, cleared = lines
+    assert active.startswith("2023-11-14T22:13:21.000Z  ACTIVE       PUSHROD_OUT_OF_ADJUSTMENT")
+    assert active.endswith("(stroke 55.1 mm (2.17 in), limit 50.8 mm (2.00 in))")
+    assert app.startswith("2023-11-14T22:13:23.600Z  APPLICATION  front_left  "
+                          "peak 620.0 kPa (89.9 psig)  apply 0.310 s pass")
+    assert sample.startswith("2023-11-14T22:13:23.700Z  SAMPLE       front_left  "
+                             "measured 500.0 kPa (72.5 psig)  model 498.0 kPa (72.2 psig)")
+    assert "stroke 45.0 mm (1.77 in)" in sample
+    assert "est. stroke 52.0 +- 1.5 mm (2.05 +- 0.06 in)" in sample
+    # milliseconds truncated, as a clock shows them (not rounded up to the next second)
+    assert cleared.startswith("2023-11-14T22:14:21.234Z  CLEARED      PUSHROD_OUT_OF_ADJUSTMENT")

@@ -216,19 +216,22 @@ def test_alerts_ctrl_c_exits_cleanly(hub):
 def test_alert_lines_are_readable():
     line = format_fault(roundtrip(fault_message(edge())))
     assert line.startswith("12.345 s  RAISED       PUSHROD_OUT_OF_ADJUSTMENT  front_left  red")
-    assert "SPN 520208 FMI 7" in line and line.endswith("(stroke 55.1 mm, limit 50.8 mm)")
+    assert "SPN 520208 FMI 7" in line
+    assert line.endswith("(stroke 55.1 mm (2.17 in), limit 50.8 mm (2.00 in))")
     assert "CLEARED" in format_fault(roundtrip(fault_message(edge(False, chamber=None))))
     assert "vehicle" in format_fault(roundtrip(fault_message(edge(False, chamber=None))))
     assert format_fault(roundtrip(fault_message(edge())), "ACTIVE").split()[2] == "ACTIVE"
     app = format_application(roundtrip(application_message(application())))
-    assert app.startswith("3.600 s  APPLICATION  front_left  peak 620.0 kPa  apply 0.310 s pass")
+    assert app.startswith("3.600 s  APPLICATION  front_left  peak 620.0 kPa (89.9 psig)  "
+                          "apply 0.310 s pass")
     assert app.endswith("FMVSS 121 pass")
     failed = format_application(roundtrip(application_message(application(
         apply_time_s=0.61, apply_verdict="fail"))))
     assert "FMVSS 121 FAIL" in failed
     sample = format_sample(roundtrip(sample_message(chamber(2_000_000), estimate(1))))
-    assert "measured 500.0 kPa  model 498.0 kPa  residual +2.0 kPa" in sample
-    assert "est. stroke 52.0 +- 1.5 mm" in sample
+    assert ("measured 500.0 kPa (72.5 psig)  model 498.0 kPa (72.2 psig)  residual +2.0 kPa "
+            "(+0.29 psi)") in sample
+    assert "est. stroke 52.0 +- 1.5 mm (2.05 +- 0.06 in)" in sample
     assert "measured -" in format_sample(roundtrip(sample_message(chamber(1, measured=math.nan))))
 
 

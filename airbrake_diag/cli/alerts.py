@@ -2,7 +2,11 @@
 
 One readable line per event (fault raised/cleared, completed application, and with
 ``--samples`` each decimated sample), or with ``--json`` every message as received, one JSON
-object per line (schema: ``docs/stream.md``). The faults active when the client connects are
+object per line (schema: ``docs/stream.md``). Each line starts with the event's time as ISO 8601
+UTC with milliseconds (``2023-11-14T22:13:20.123Z``): the records' clock is the frames' (CAN
+receive time live, the recorded time in a replay), a wall clock; a clock that starts before
+2000 (a synthetic log's) is printed as seconds instead. Pressures are kPa gauge with psig next
+to them, strokes mm with inches. The faults active when the client connects are
 printed first, marked ``ACTIVE``. Connection notes go to stderr, events to stdout.
 
 Exit status: 0 when the server closes the stream normally (or after ``--count`` events), 130
@@ -14,8 +18,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from collections.abc import Callable
+from datetime import UTC, datetime
 from typing import Any, TextIO
 from urllib.parse import urlsplit, urlunsplit
 
@@ -27,6 +33,7 @@ from airbrake_diag.stream.messages import (
     is_loopback,
     subscribe_message,
 )
+from airbrake_diag.units import INCH_M, KPA_PA, PSI_PA
 
 #: Where ``alerts`` connects by default (the daemon's default stream address).
 DEFAULT_URL = f"ws://127.0.0.1:8765{STREAM_PATH}"
@@ -37,6 +44,9 @@ TOKEN_ENV = "AIRBRAKE_STREAM_TOKEN"
 MAX_SERVER_MESSAGE_BYTES = 1 << 20
 #: Width of the event word column.
 _EVENT_WIDTH = 11
+#: Record times from this epoch second on (2000-01-01T00:00:00Z) are a wall clock and print as
+#: ISO 8601; earlier ones (a log whose clock starts at 0) as seconds.
+WALL_CLOCK_FROM_S = 946_684_800
 
 _REFUSALS = {
     401: "refused (HTTP 401): the stream needs a token (--token or ${env})",
@@ -53,7 +63,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         description="Connect to the WebSocket alert stream of a running daemon and print one "
                     "line per event: fault raised and cleared, each completed brake "
                     "application with its FMVSS 121 timing, and (--samples) decimated "
-                    "chamber samples. Pressures kPa gauge. Ctrl-C to stop.")
+                    "chamber samples. Times ISO 8601 UTC; pressures kPa gauge (psig), "
+                    "strokes mm (in). Ctrl-C to stop.")
     parser.add_argument("--url", default=DEFAULT_URL,
                         help=f"the stream (default {DEFAULT_URL}; a URL without a path gets "
                              f"{STREAM_PATH})")
@@ -84,29 +95,61 @@ def stream_url(url: str) -> str:
 
 # ------------------------------------------------------------------ formatting (pure)
 def _kpa(x: float | None) -> str:
-    return "-" if x is None else f"{x:.1f} kPa"
+    """Gauge kPa with psig next to it: ``620.0 kPa (89.9 psig)``."""
+    return "-" if x is None else f"{x:.1f} kPa ({x * KPA_PA / PSI_PA:.1f} psig)"
+
+
+def _mm(x: float | None, sigma: float | None = None) -> str:
+    """mm with inches next to it: ``52.0 mm (2.05 in)``, ``52.0 +- 1.5 mm (2.05 +- 0.06 in)``."""
+    if x is None:
+        return "-"
+    inch = 1e-3 / INCH_M
+    if sigma is None:
+        return f"{x:.1f} mm ({x * inch:.2f} in)"
+    return f"{x:.1f} +- {sigma:.1f} mm ({x * inch:.2f} +- {sigma * inch:.2f} in)"
+
+
+_MM = re.compile(r"(?<![\w.])(\d+(?:\.\d+)?) mm\b")
+
+
+def with_inches(text: str) -> str:
+    """``text`` (a fault's detail from the engine) with every length in mm followed by inches:
+    ``stroke 55.1 mm, limit 50.8 mm`` -> ``stroke 55.1 mm (2.17 in), limit 50.8 mm (2.00 in)``."""
+    return _MM.sub(lambda m: f"{m.group(0)} ({float(m.group(1)) * 1e-3 / INCH_M:.2f} in)", text)
 
 
 def _s(x: float | None) -> str:
     return "-" if x is None else f"{x:.3f} s"
 
 
-def _line(t_s: float, event: str, *fields: str) -> str:
-    return "  ".join([f"{t_s:.3f} s", event.ljust(_EVENT_WIDTH), *fields]).rstrip()
+def format_time(t_ns: int) -> str:
+    """A record time [ns on the records' clock] as ISO 8601 UTC with milliseconds
+    (``2023-11-14T22:13:20.123Z``), or ``12.345 s`` when the clock is not a wall clock
+    (before :data:`WALL_CLOCK_FROM_S`)."""
+    if t_ns < WALL_CLOCK_FROM_S * 1_000_000_000:
+        return f"{t_ns / 1e9:.3f} s"
+    whole, ns = divmod(int(t_ns), 1_000_000_000)
+    stamp = datetime.fromtimestamp(whole, UTC).strftime("%Y-%m-%dT%H:%M:%S")
+    return f"{stamp}.{ns // 1_000_000:03d}Z"  # truncated, as clocks show time
+
+
+def _line(msg: dict, event: str, *fields: str) -> str:
+    when = format_time(msg["t_ns"]) if "t_ns" in msg else f"{msg['t_s']:.3f} s"
+    return "  ".join([when, event.ljust(_EVENT_WIDTH), *fields]).rstrip()
 
 
 def format_fault(msg: dict, event: str | None = None) -> str:
     """A ``fault`` message as one line; ``event`` overrides RAISED/CLEARED (ACTIVE)."""
     word = event or ("RAISED" if msg["edge"] == "raised" else "CLEARED")
-    text = _line(msg["t_s"], word, msg["code"], msg["chamber_id"] or "vehicle",
+    text = _line(msg, word, msg["code"], msg["chamber_id"] or "vehicle",
                  msg["severity"], f"SPN {msg['spn']} FMI {msg['fmi']}", msg["description"])
-    return f"{text}  ({msg['detail']})" if msg.get("detail") else text
+    return f"{text}  ({with_inches(msg['detail'])})" if msg.get("detail") else text
 
 
 def format_application(msg: dict) -> str:
     """An ``application`` message as one line."""
     verdict = {True: "FMVSS 121 pass", False: "FMVSS 121 FAIL", None: "not judged"}
-    return _line(msg["t_s"], "APPLICATION", msg["chamber_id"],
+    return _line(msg, "APPLICATION", msg["chamber_id"],
                  f"peak {_kpa(msg['peak_kpa'])}",
                  f"apply {_s(msg['apply_time_s'])} {msg['apply_verdict']}",
                  f"release {_s(msg['release_time_s'])} {msg['release_verdict']}",
@@ -118,17 +161,17 @@ def format_sample(msg: dict) -> str:
     res = msg["residual_kpa"]
     fields = [msg["chamber_id"], f"measured {_kpa(msg['measured_kpa'])}",
               f"model {_kpa(msg['predicted_kpa'])}",
-              "residual -" if res is None else f"residual {res:+.1f} kPa",
-              "stroke -" if msg["pushrod_mm"] is None else f"stroke {msg['pushrod_mm']:.1f} mm",
-              msg["valve_phase"]]
+              "residual -" if res is None
+              else f"residual {res:+.1f} kPa ({res * KPA_PA / PSI_PA:+.2f} psi)",
+              f"stroke {_mm(msg['pushrod_mm'])}", msg["valve_phase"]]
     est = msg.get("estimate")
     if est and est.get("stroke_mm") is not None:
-        fields.append(f"est. stroke {est['stroke_mm']:.1f} +- {est['stroke_sigma'] or 0:.1f} mm")
+        fields.append(f"est. stroke {_mm(est['stroke_mm'], est['stroke_sigma'] or 0.0)}")
     if est and est.get("leak_psi_min") is not None:
         fields.append(f"leak {est['leak_psi_min']:.2f} psi/min")
     if msg["resynced"]:
         fields.append("resynced")
-    return _line(msg["t_s"], "SAMPLE", *fields)
+    return _line(msg, "SAMPLE", *fields)
 
 
 _FORMATTERS: dict[str, Callable[[dict], str]] = {
@@ -242,4 +285,4 @@ def _print_stream(ws: Any, url: str, kinds: list[str], as_json: bool, count: int
 
 
 __all__ = ["DEFAULT_URL", "TOKEN_ENV", "add_subparser", "format_application",
-           "format_fault", "format_sample", "run", "stream_url"]
+           "format_fault", "format_sample", "format_time", "run", "stream_url", "with_inches"]
