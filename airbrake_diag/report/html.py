@@ -212,9 +212,9 @@ def _baseline_html(report: InspectionReport) -> str:
         '<p class="small">No difference from Table I was measured (or this log does not '
         'hold them: run the report on the raw log to recompute).</p>')
     return (f'<div id="baseline" class="baseline uncommissioned"><b>UNCOMMISSIONED: judged on '
-            f'Table I</b> (the TAMU bench), not on this truck&#39;s own healthy values. '
-            f'{_e(b.get("note", ""))} Differences from Table I, reported as such and not as '
-            f'faults:{body}</div>')
+            f'Table I</b>, not on this truck&#39;s own healthy values. '
+            f'<span class="small">{_e(b.get("note", ""))}</span> Differences from Table I '
+            f'(reported as such, not as faults):{body}</div>')
 
 
 def _wheel(report: InspectionReport, chamber_id: str) -> str:
