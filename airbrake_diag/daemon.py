@@ -97,6 +97,9 @@ REFUSED_INTERFACES = {"udp_multicast": "it sends every frame to the LAN"}
 RECV_TIMEOUT_S = 0.1
 #: On a quiet bus the pipeline is ticked this often [s] so that timeouts fire.
 TICK_PERIOD_S = 0.1
+#: ``t_ns`` of a daemon event emitted before the first frame (no frame clock yet): the
+#: pipeline thread stamps it with the first frame's time (:meth:`Daemon._stamp_events`).
+UNSTAMPED = -1
 #: The log is flushed this often [s]: at most this much is lost on kill -9.
 FLUSH_PERIOD_S = 1.0
 #: How often a quiet SocketCAN bus has its link state checked [s].
@@ -725,10 +728,36 @@ class Daemon:
         return ref[0] + (time.monotonic_ns() - ref[1])
 
     def _emit(self, kind: str, source: str, detail: str) -> None:
-        """A daemon health event: printed now, logged by the pipeline thread."""
-        ev = HealthEvent(self._frame_clock_ns(), kind, source, detail)
+        """A daemon health event: printed now, logged by the pipeline thread. Stamped on the
+        frame clock like every record, so that the log's times stay monotone when the frames
+        carry a clock other than this machine's (a replayed log: the demo's MCAP spanned
+        1127 days); ``wall_ns`` keeps the wall clock. Before the first frame there is no frame
+        clock yet: the event is :data:`UNSTAMPED` and the pipeline thread logs it with the
+        first frame's time (or, when no frame ever comes, its wall time) in
+        :meth:`_stamp_events`."""
+        ref = self._clock_ref
+        t_ns = UNSTAMPED if ref is None else ref[0] + (time.monotonic_ns() - ref[1])
+        ev = HealthEvent(t_ns, kind, source, detail, time.time_ns())
         self._events.append(ev)
         self.printer.event(ev)
+
+    def _stamp_events(self, batch: list, first_frame_ns: int | None, finished: bool) -> None:
+        """Move the daemon's pending events into ``batch``, each on the frame clock and no
+        later than ``first_frame_ns`` (they happened before the frames now taken were
+        received). Unstamped ones (emitted before any frame) wait for the first frame,
+        unless the run is ``finished`` without one: then the wall clock is the log's only
+        clock."""
+        ref = self._clock_ref
+        if first_frame_ns is None and ref is None and not finished:
+            return
+        while self._events:
+            ev = self._events.popleft()
+            if ev.t_ns == UNSTAMPED:
+                ev.t_ns = (first_frame_ns if first_frame_ns is not None
+                           else self._frame_clock_ns() if ref is not None else ev.wall_ns)
+            elif first_frame_ns is not None and ev.t_ns > first_frame_ns:
+                ev.t_ns = first_frame_ns
+            batch.append([ev])
 
     def _fail(self, what: str, exc: BaseException) -> None:
         if self.failure is None:
@@ -903,8 +932,8 @@ class Daemon:
                         except queue.Empty:
                             break
                 # events happened before the frames now taken were received
-                while self._events:
-                    batch.append([self._events.popleft()])
+                if self._events:
+                    self._stamp_events(batch, items[0][1].t_ns if items else None, finished)
                 for rx_ns, frame in items:
                     try:
                         records = step(frame)

@@ -79,12 +79,15 @@ class ChamberEstimate:
 class HealthEvent:
     """Something the receive path noticed: ``kind`` is a short code (see
     :data:`airbrake_diag.pipeline.PIPELINE_EVENT_KINDS` and
-    :data:`airbrake_diag.daemon.DAEMON_EVENT_KINDS`), ``source`` what it concerns, ``detail`` text."""
+    :data:`airbrake_diag.daemon.DAEMON_EVENT_KINDS`), ``source`` what it concerns, ``detail`` text.
+    ``t_ns`` is on the frame clock, as every record's; ``wall_ns``: the wall clock (UTC epoch
+    ns) when the daemon itself noticed it, None for what the frames tell."""
 
     t_ns: int
     kind: str
     source: str
     detail: str
+    wall_ns: int | None = None
 
 
 @dataclass(slots=True)

@@ -165,3 +165,49 @@ def test_alerts_prints_iso_utc_times_and_us_units_next_to_si(capsys):
     assert "est. stroke 52.0 +- 1.5 mm (2.05 +- 0.06 in)" in sample
     # milliseconds truncated, as a clock shows them (not rounded up to the next second)
     assert cleared.startswith("2023-11-14T22:14:21.234Z  CLEARED      PUSHROD_OUT_OF_ADJUSTMENT")
+
+
+# ------------------------------------------------------------------ the daemon's log clock
+def test_daemon_log_times_span_the_frames_not_the_wall_clock(tmp_path):
+    """The daemon's own health events (bus_open before any frame, the J1939 address claim)
+    are stamped on the frame clock, so that a log of a recorded bus (frames on 2023-11-14)
+    spans the frames' duration, not the years to today; the wall time stays a field."""
+    import time as _time
+
+    from test_daemon_diagnostics import Run, wait_for
+
+    from airbrake_diag.daemon import DAEMON_EVENT_KINDS
+    from airbrake_diag.io.mcap_log import iter_messages
+    from airbrake_diag.replay import open_frames
+    from airbrake_diag.vehicle import load_vehicle
+
+    frames = list(open_frames(LOGS / "fault_free_90.mcap").frames)
+    frames = [f for f in frames if f.t_ns - frames[0].t_ns <= 2_000_000_000]
+    wall_before = _time.time_ns()
+    r = Run(tmp_path, load_vehicle(), dm1_broadcast=True)
+    try:
+        r.start()  # the bus is open (its bus_open event) before the first frame is sent
+        wait_for(lambda: r.daemon.node is None or r.daemon.node.can_transmit,
+                 "the address claim", timeout_s=30)
+        r.play(frames)
+        r.stop()
+    finally:
+        r.close()
+    wall_after = _time.time_ns()
+    times = [m.log_time_ns for m in iter_messages(r.path)]
+    assert len(times) > len(frames)
+    first, last = frames[0].t_ns, frames[-1].t_ns
+    # every message within the frames' span, give or take the stop (seconds, not years)
+    assert min(times) >= first, (min(times) - first) / 86400e9
+    assert max(times) - last < 60e9, (max(times) - last) / 86400e9
+    events = [json.loads(m.data) for m in iter_messages(r.path, ["/health/events"])]
+    kinds = [e["kind"] for e in events]
+    assert "bus_open" in kinds and "address_claimed" in kinds
+    for e in events:
+        assert first <= e["t_ns"] <= last + 60e9
+        if e["kind"] in DAEMON_EVENT_KINDS:  # the daemon's own: the wall clock as a field
+            assert wall_before <= e["wall_ns"] <= wall_after, e
+        else:  # what the frames tell (the pipeline's): the frame clock only
+            assert e["wall_ns"] is None, e
+    # in file order the log times never step back by more than a batch's interleaving
+    assert max(a - b for a, b in zip(times, times[1:], strict=False)) < 1e9

@@ -196,7 +196,10 @@ SCHEMAS: dict[str, dict] = {
         "airbrake_diag.HealthEvent", "something the receive path noticed", {
             "t_ns": _T_NS, "kind": _str("short code (stale, lost, out_of_order, bus_off, ...)"),
             "source": _str("what it concerns: treadle, supply, a chamber id, the bus"),
-            "detail": _str("human-readable detail")}),
+            "detail": _str("human-readable detail"),
+            "wall_ns": _int("wall clock (UTC epoch) when the daemon noticed it [ns] (t_ns is "
+                            "on the frame clock); null for what the frames tell",
+                            nullable=True)}),
     "airbrake_diag.HealthSnapshot": _object(
         "airbrake_diag.HealthSnapshot", "pipeline counters and rates, once per second", {
             "t_ns": _T_NS,
@@ -806,7 +809,8 @@ class McapLog:
     def _write_event(self, ev: HealthEvent) -> None:
         t = ev.t_ns
         self._w.add(self._events, t, json_object((
-            ("t_ns", t), ("kind", ev.kind), ("source", ev.source), ("detail", ev.detail))))
+            ("t_ns", t), ("kind", ev.kind), ("source", ev.source), ("detail", ev.detail),
+            ("wall_ns", ev.wall_ns))))
         sec, nsec = divmod(t, 1_000_000_000)
         self._w.add(self._log, t, json_object((
             ("timestamp", _RawJson('{"sec":%d,"nsec":%d}' % (sec, nsec))),
