@@ -209,5 +209,9 @@ def test_daemon_log_times_span_the_frames_not_the_wall_clock(tmp_path):
             assert wall_before <= e["wall_ns"] <= wall_after, e
         else:  # what the frames tell (the pipeline's): the frame clock only
             assert e["wall_ns"] is None, e
-    # in file order the log times never step back by more than a batch's interleaving
-    assert max(a - b for a, b in zip(times, times[1:], strict=False)) < 1e9
+    # every topic's log times are monotone (the diagnostics thread's topics may lag the
+    # frames' in file order: each record keeps its own frame time)
+    last: dict[str, int] = {}
+    for m in iter_messages(r.path):
+        assert m.log_time_ns >= last.get(m.topic, 0), m.topic
+        last[m.topic] = m.log_time_ns
