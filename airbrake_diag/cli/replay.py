@@ -168,7 +168,8 @@ def run(args: argparse.Namespace) -> int:
     if args.summary is not None and args.no_diagnostics:
         raise AirbrakeDiagError("--summary needs the diagnostics stage (drop --no-diagnostics)")
     printer = None if args.quiet_faults else EdgePrinter(human, bar)
-    live = start_sinks(args, vehicle or (lambda: _vehicle_of(args.input)))
+    live = start_sinks(args, lambda: _with_baseline(vehicle or _vehicle_of(args.input),
+                                                     args.baseline))
     for url in live.urls:
         print(url, file=human, flush=True)
     try:
@@ -358,6 +359,16 @@ def _vehicle_of(path: str):
 
     embedded = vehicle_from_metadata(open_frames(path).metadata, str(path))
     return embedded[0] if embedded is not None else load_vehicle(None)
+
+
+def _with_baseline(vehicle, baseline: str | None):
+    """``vehicle`` with the ``--baseline`` the replay will judge it with (the stream's hello
+    and the page name that one)."""
+    if baseline is None:
+        return vehicle
+    from airbrake_diag.io.baseline_file import baseline_for_vehicle
+
+    return dataclasses.replace(vehicle, baseline=baseline_for_vehicle(vehicle, baseline))
 
 
 def _can_errors() -> tuple[type[BaseException], ...]:

@@ -190,6 +190,16 @@ def table1_baseline(vehicle) -> Baseline:
                            "this vehicle's)")
 
 
+def baseline_of(vehicle) -> Baseline | None:
+    """The baseline a vehicle config judges against: the one loaded with it, or Table I when
+    it says ``baseline = "table1"``; None when uncommissioned."""
+    if vehicle.baseline is not None:
+        return vehicle.baseline
+    if getattr(vehicle, "baseline_path", None) == TABLE1:
+        return table1_baseline(vehicle)
+    return None
+
+
 def uncommissioned() -> dict:
     """The ``baseline`` field when the diagnostics run on Table I alone."""
     return {"status": "uncommissioned",

@@ -42,10 +42,9 @@ from airbrake_diag.diagnostics.applications import (
     TimingCriteria,
 )
 from airbrake_diag.diagnostics.baseline import (
-    TABLE1,
     Baseline,
     ChamberBaseline,
-    table1_baseline,
+    baseline_of,
     uncommissioned,
 )
 from airbrake_diag.diagnostics.estimator import ChamberEstimator, Estimate, EstimatorConfig
@@ -347,9 +346,7 @@ class Diagnostics:
         self.vehicle = vehicle
         self.cfg = config or load_diagnostics_config()
         if baseline is FROM_VEHICLE:
-            baseline = vehicle.baseline
-            if baseline is None and vehicle.baseline_path == TABLE1:
-                baseline = table1_baseline(vehicle)
+            baseline = baseline_of(vehicle)
         self.baseline = baseline
         self.catalogue = load_catalogue(self.cfg.catalogue_path or
                                         config_dir() / "faults.toml")

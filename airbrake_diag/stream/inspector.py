@@ -57,11 +57,9 @@ def baseline_description(vehicle: VehicleConfig) -> dict[str, Any]:
     """Which baseline ``Diagnostics(vehicle)`` judges against, as its summaries say it
     (``Baseline.describe()``, or the ``uncommissioned`` note when it runs on Table I alone;
     ``baseline = "table1"`` in the config is Table I taken as a commissioned baseline)."""
-    from airbrake_diag.diagnostics.baseline import TABLE1, table1_baseline, uncommissioned
+    from airbrake_diag.diagnostics.baseline import baseline_of, uncommissioned
 
-    baseline = vehicle.baseline
-    if baseline is None and getattr(vehicle, "baseline_path", None) == TABLE1:
-        baseline = table1_baseline(vehicle)
+    baseline = baseline_of(vehicle)
     return baseline.describe() if baseline is not None else uncommissioned()
 
 
