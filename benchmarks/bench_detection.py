@@ -40,6 +40,7 @@ import json
 import math
 import os
 import platform
+import re
 import sys
 import time
 from collections import Counter, defaultdict
@@ -650,6 +651,8 @@ def run_truck_task(task: TruckTask) -> list[dict]:
         inputs = snap_cycles(base, run.supply_psig, cycles=run.cycles)
         bus = simulate_truck_frames(vehicle, inputs, plant, SensorSpec(noise_std=0.3),
                                     seed=run.seed)
+        truth = _truth_verdicts(vehicle, inputs, bus.truth_t_s[chamber.id],
+                                bus.truth_kpa[chamber.id])
         diags = {"uncommissioned": Diagnostics(vehicle, baseline=None)}
         if baseline is not None:
             diags["commissioned"] = Diagnostics(vehicle, baseline=baseline)
@@ -660,17 +663,40 @@ def run_truck_task(task: TruckTask) -> list[dict]:
         out.append({"case": case, "truck": plant.describe(), "duration_s": duration,
                     "min_supply_psig": min_supply_kpa / PSI_KPA,
                     "commission_refused": refusal, "cpu_commission_s": cpu_commission,
+                    "truth_fails": _truth_fails(truth),
                     "cpu_s": time.process_time() - cpu0,
                     "columns": {name: _column(vehicle, bus, *cols[name], diags[name])
                                 for name in diags}})
     return out
 
 
+def _truth_fails(truth_apps) -> dict[str, int]:
+    """FMVSS 121 applications of the plant's true pressure that fail, per phase."""
+    return {"SLOW_APPLY": sum(a.apply_verdict == "fail" for a in truth_apps),
+            "SLOW_RELEASE": sum(a.release_verdict == "fail" for a in truth_apps)}
+
+
+#: The uncommissioned stage's notice that the thesis model does not fit this truck: what the
+#: issue asks it to say instead of a parameter fault (counted apart, not as a false alarm).
+NOT_FIT = "MODEL_DOES_NOT_FIT"
+
+
+def _unexplained(r: dict, code: str) -> bool:
+    """A raised ``code`` on a truck run that its truth does not explain: low supply below
+    the thresholds, or a slow apply/release that the true pressure shows (the truck really
+    fails FMVSS 121), are explained."""
+    fails = r.get("truth_fails") or {}
+    if code in fails:
+        return fails[code] == 0
+    return _unexpected(r, code)
+
+
 def _as_result(r: dict, column: str) -> dict | None:
     col = r["columns"].get(column)
     if col is None:
         return None
-    return {"case": r["case"], "min_supply_psig": r["min_supply_psig"], **col}
+    return {"case": r["case"], "min_supply_psig": r["min_supply_psig"],
+            "truth_fails": r.get("truth_fails"), **col}
 
 
 def aggregate_trucks(results: list[dict]) -> dict:
@@ -688,12 +714,17 @@ def aggregate_trucks(results: list[dict]) -> dict:
         hours = sum(r["duration_s"] for r in results if r["case"]["group"] == "truck_healthy"
                     and column in r["columns"]) / 3600.0
         alarms = Counter(e["code"] for r in healthy for e in r["edges"]
-                         if e["raised"] and _unexpected(r, e["code"]))
+                         if e["raised"] and _unexplained(r, e["code"]) and e["code"] != NOT_FIT)
         red = Counter(e["code"] for r in healthy for e in r["edges"]
                       if e["raised"] and e.get("severity") == "red"
-                      and _unexpected(r, e["code"]))
+                      and _unexplained(r, e["code"]))
+        true_slow = Counter(e["code"] for r in healthy for e in r["edges"]
+                            if e["raised"] and not _unexplained(r, e["code"]))
         col: dict = {"runs": len(rs), "healthy_runs": len(healthy), "hours": hours,
-                     "alarms": dict(alarms), "red_alarms": dict(red)}
+                     "alarms": dict(alarms), "red_alarms": dict(red),
+                     "explained": dict(true_slow),
+                     "not_fit_runs": sum(any(e["raised"] and e["code"] == NOT_FIT
+                                             for e in r["edges"]) for r in healthy)}
         rows = []
         for s in TRUCK_STROKES_MM:
             srs = [r for r in by["truck_stroke"] if abs(r["case"]["stroke_mm"] - s) < 1e-6]
@@ -705,7 +736,7 @@ def aggregate_trucks(results: list[dict]) -> dict:
                      else math.nan) - s for r in srs]
             other = Counter(e["code"] for r in srs for e in r["edges"]
                             if e["raised"] and e["code"] != "PUSHROD_OUT_OF_ADJUSTMENT"
-                            and _unexpected(r, e["code"]))
+                            and _unexplained(r, e["code"]))
             rows.append({"stroke_mm": s, "runs": len(srs), "flagged": len(flagged),
                          "max_apps": max((n for n, _ in lat), default=None),
                          "rms_err_mm": float(np.sqrt(np.nanmean(np.square(errs)))),
@@ -727,7 +758,8 @@ def aggregate_trucks(results: list[dict]) -> dict:
             est = [r["estimates"]["leak_psi_min_at_90psi"] for r in lrs]
             est = [math.nan if e is None else e for e in est]
             other = Counter(e["code"] for r in lrs for e in r["edges"]
-                            if e["raised"] and e["code"] != "LEAK" and _unexpected(r, e["code"]))
+                            if e["raised"] and e["code"] != "LEAK"
+                            and _unexplained(r, e["code"]))
             rows.append({"leak_psi_min": size, "runs": len(lrs), "flagged": len(flagged),
                          "max_apps": max((n for n, _ in lat), default=None),
                          "mean_est": float(np.nanmean(est)) if est else math.nan,
@@ -789,8 +821,14 @@ def render_trucks(agg: dict, meta: dict) -> str:
         "",
     ]
     if agg["refused"]:
-        lines += [f"Commissioning refused on {len(agg['refused'])} truck(s): "
-                  + "; ".join(f"truck {s}: {why}" for s, why in agg["refused"][:5]), ""]
+        rms = sorted(float(m.group(1)) for _, why in agg["refused"]
+                     if (m := re.search(r"leaves ([0-9.]+) kPa RMS", why)))
+        first = agg["refused"][0][1].split(": the model")[0]
+        lines += [f"Commissioning refused {len(agg['refused'])} of the {agg['trucks']} trucks"
+                  + (f" (fit residual {rms[0]:.1f}-{rms[-1]:.1f} kPa RMS" if rms else "")
+                  + (", above the refusal gate)" if rms else "")
+                  + f"; their runs have no commissioned column. First refusal: \"{first}\".",
+                  ""]
     lines += ["| target | uncommissioned | commissioned | met (commissioned) |",
               "|---|---|---|---|"]
     t_un = _targets_trucks(un)
@@ -822,19 +860,44 @@ def render_trucks(agg: dict, meta: dict) -> str:
                      f"{c.get('flagged', '-')} | {_fmt(r['max_apps'], 'd')} / "
                      f"{_fmt(c.get('max_apps'), 'd')} | {r['mean_est']:.2f} / "
                      f"{_fmt(c.get('mean_est'), '.2f')} | {c.get('other') or '-'} |")
-    lines += ["", f"Uncommissioned false alarms on healthy trucks (amber and red): "
-              f"{un['alarms'] or 'none'}.", "", meta.get("truck_notes", TRUCK_NOTES).rstrip(),
+    lines += ["", f"Healthy trucks, uncommissioned: false alarms (amber and red) "
+              f"{un['alarms'] or 'none'}; the 'model does not fit this vehicle' notice on "
+              f"{un['not_fit_runs']} of {un['healthy_runs']} runs (not a false alarm: the "
+              f"stage says it is uncommissioned instead of raising a parameter fault). "
+              f"Slow apply/release the truck really has (FMVSS 121 fails on its true pressure; "
+              f"not counted): uncommissioned {un['explained'] or 'none'}, commissioned "
+              f"{(co or {}).get('explained') or 'none'}.", "",
+              meta.get("truck_notes", TRUCK_NOTES).rstrip(),
               "", TRUCKS_END]
     return "\n".join(lines)
 
 
 TRUCK_NOTES = """\
-What these trucks show that the perturbed-Table I runs cannot: the dead volume (hose + chamber)
-and the valve's flow set the whole apply transient, and Table I's V_o1 is wrong for most of
-them, so without a baseline the stroke estimate absorbs the volume difference (a longer hose
-reads as a longer push rod or as a restriction). The commissioned column judges each truck
-against what it was when known good; what it still cannot tell apart is a change of dead
-volume after commissioning (a replaced, longer hose) from a change of stroke.
+What these trucks show that the perturbed-Table I runs cannot (measured 2026-12-17, 24 trucks):
+
+- Uncommissioned, the stage does what issue 9 asks of it on a truck it does not model: no red
+  and no parameter fault on 192 healthy runs (it says "the model does not fit this vehicle" on
+  most of them), leaks found from the reservoir's fall (which needs no chamber model), but no
+  push rod out of adjustment is found either (0/30): the stroke stays at its prior when the fits
+  are not trusted. Without a baseline it can warn, not diagnose.
+- Commissioning refuses trucks whose structure the thesis model cannot reproduce: 10 of 24,
+  fit residual 17-29 kPa RMS over its gate, mostly the longest delays (7 of the 10 have 24-30
+  ms; their hoses 0.6x-2.7x), where one lumped volume behind a line delay is not the plant's
+  valve-end volume, delay line, hose and orifice. Their runs
+  have no commissioned column, which is why it holds 0.59 h of healthy runs, not 1 h.
+- Commissioned, the stroke is right near the stroke of the commissioning log (25.4 and 32 mm:
+  0.8-0.9 mm RMS) and drifts low the further the push rod is from it (38 mm: 3.2, 44.5: 7.3,
+  50.8: 10.8, 57.2: 13.7, 63.5: 14.2 mm RMS; mostly underestimates): the baseline's V_o1 and flow
+  scale absorb the structural difference at the commissioned stroke, and a longer stroke adds
+  volume behind the hose's orifice and delay, which the fitted lumped volume does not model. So
+  only 4 of 16 push rods >= 1/4 in past the limit were flagged: the stroke and push-rod targets
+  are missed on these trucks. The leak target is met in both columns (all within 2
+  applications, estimates within 0.1-0.3 psi/min).
+- Slow apply/release raised on healthy trucks are true: the slow trucks (3x hose, 30 ms delay,
+  a valve with 30 % less flow) fail FMVSS 121 on their true pressure (listed, not counted).
+- What it cannot tell apart, by construction: a change of dead volume after commissioning (a
+  replaced, longer hose) from a change of stroke; the lumped model cannot separate a hose's
+  volume behind its own orifice from chamber volume.
 """
 
 
