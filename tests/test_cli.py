@@ -270,6 +270,15 @@ def test_demo_runs_the_daemon_on_recorded_logs(tmp_path, capsys):
     assert "PUSHROD_OUT_OF_ADJUSTMENT" in (out_dir / "report.html").read_text()
     assert "live inspector page while the demo runs: http://127.0.0.1:" in stdout
     assert (out_dir / "apply_exhaust_90.png").stat().st_size > 20_000
+    # part two: a truck that is not the bench, commissioned, its worn push rod found only
+    # against its own baseline (on Table I alone: uncommissioned, not assessed, no red fault)
+    assert "baseline: commissioned (Table I" in stdout
+    truck = stdout.split("a truck that is not the bench", 1)[1]
+    alone, _, against = truck.partition("against its baseline")
+    assert "on Table I alone: baseline: uncommissioned" in alone
+    assert "PUSHROD" not in alone and "FAULT" not in alone
+    assert "baseline: commissioned" in against and "FAULT PUSHROD_OUT_OF_ADJUSTMENT" in against
+    assert (out_dir / "truck_baseline.json").is_file()
 
 
 def test_version_in_process(capsys):
