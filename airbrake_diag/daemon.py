@@ -66,7 +66,6 @@ from array import array
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
@@ -1052,11 +1051,11 @@ class Daemon:
         """``run --commission``: once every chamber has its applications, fit the baseline,
         hand it to the shell to persist and diagnose against it from now on."""
         from airbrake_diag.errors import AirbrakeDiagError
+        from airbrake_diag.io.baseline_file import created_now
 
         try:
-            baseline = self.commissioner.poll(
-                self.diagnostics, created_at=datetime.now(UTC).isoformat(timespec="seconds"),
-                software_version=__version__)
+            baseline = self.commissioner.poll(self.diagnostics, created_at=created_now(),
+                                              software_version=__version__)
         except AirbrakeDiagError as exc:
             self._emit("commissioning_refused", "commissioning", str(exc))
             return

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import sys
-from datetime import UTC, datetime
 from pathlib import Path
 
 from airbrake_diag.errors import AirbrakeDiagError
@@ -82,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``commission``; returns the exit status."""
     from airbrake_diag import __version__
     from airbrake_diag.diagnostics.commissioning import CommissioningConfig, commission_frames
-    from airbrake_diag.io.baseline_file import save_baseline
+    from airbrake_diag.io.baseline_file import created_now, save_baseline
     from airbrake_diag.replay import open_frames, vehicle_from_metadata
     from airbrake_diag.vehicle import load_vehicle
 
@@ -105,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     frames = _one_clock(sources)
     baseline = commission_frames(
         vehicle, frames, stated, config=cfg,
-        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
+        created_at=created_now(),
         software_version=__version__,
         sources=tuple({"name": Path(p).name, "sha256": _sha256(p)} for p in args.logs))
     save_baseline(baseline, out)

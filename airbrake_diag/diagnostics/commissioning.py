@@ -104,6 +104,16 @@ def refusal_faults(diag: Diagnostics) -> list[str]:
             for e in diag.edges if e.raised and e.code not in COMMISSIONING_TOLERATED]
 
 
+def check_known_good(diag: Diagnostics) -> None:
+    """CommissioningError if a fault was raised in the commissioning logs."""
+    bad = refusal_faults(diag)
+    if bad:
+        raise CommissioningError(
+            "the logs show faults, so the brakes were not known-good: " + "; ".join(bad[:5])
+            + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+            + ". Repair, then record new commissioning applications")
+
+
 def commission_from_diagnostics(vehicle: VehicleConfig, diag: Diagnostics,
                                 stated_stroke_mm: dict[str, float] | None = None,
                                 config: CommissioningConfig = CommissioningConfig(), *,
@@ -120,12 +130,7 @@ def commission_from_diagnostics(vehicle: VehicleConfig, diag: Diagnostics,
         if not (isinstance(mm, (int, float)) and math.isfinite(mm) and 10.0 <= mm <= 90.0):
             raise CommissioningError(f"{cid}: stated stroke {mm!r} mm is not a push-rod "
                                      f"stroke (10-90 mm)")
-    bad = refusal_faults(diag)
-    if bad:
-        raise CommissioningError(
-            "the logs show faults, so the brakes were not known-good: " + "; ".join(bad[:5])
-            + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
-            + ". Repair, then record new commissioning applications")
+    check_known_good(diag)
     transients = diag.transients
     chambers: dict[str, ChamberBaseline] = {}
     for c in vehicle.chambers:
@@ -199,9 +204,11 @@ class OnlineCommissioner:
             return None
         have = self.progress(diag)
         if any(have.get(c.id, 0) < self.config.min_applications for c in self.vehicle.chambers):
-            if refusal_faults(diag):
+            try:
+                check_known_good(diag)   # a fault before the applications are in: refuse now
+            except CommissioningError:
                 self.done = True
-                commission_from_diagnostics(self.vehicle, diag, self.stated, self.config)
+                raise
             return None
         self.done = True
         return commission_from_diagnostics(

@@ -284,7 +284,6 @@ class _ChamberDiag:
         self.config = chamber
         self.params = params
         self.baseline = baseline
-        self.delay_s = baseline.delay_s if baseline is not None else 0.0
         # accepted per-application fits (stroke [mm], flow [-], preload [N], their variances)
         self.fits = FitWindow(cfg.decisions.robust_window, cfg.decisions.change_k_sigma)
         self.n_poor_fits = 0
@@ -320,6 +319,11 @@ class _ChamberDiag:
         self.reservoir_seen = False
         self.frames = 0
         self.heard = False
+
+    @property
+    def delay_s(self) -> float:
+        """The commissioned line delay [s] the transient fit shifts by (0 uncommissioned)."""
+        return self.baseline.delay_s if self.baseline is not None else 0.0
 
     def noise_kpa(self) -> float | None:
         """The chamber sensor's noise [kPa, 1-sigma] measured at rest: the robust spread of
@@ -797,10 +801,6 @@ class Diagnostics:
                 cd.n_leak_obs += 1
                 cd.n_resets += reset
         p = cd.est.parameters() if cd.est is not None else None
-        if fit is not None and not fit_ok:
-            gate_text = (f"fit residual {fit.rms_kpa:.1f} kPa RMS, more than the "
-                         f"{gate:.1f} kPa the sensor noise and this brake's model error "
-                         f"explain")
         report = ApplicationReport(
             application=app,
             stroke_mm=p["stroke_mm"] if p else float("nan"),
@@ -822,9 +822,12 @@ class Diagnostics:
         self.applications.append(report)
         out.append(report)
         if fit is not None and "MODEL_DOES_NOT_FIT" in self.catalogue:
-            edge = self.faults.observe_application(
-                app.t_end_ns, "MODEL_DOES_NOT_FIT", cd.id, not fit_ok,
-                gate_text if not fit_ok else f"fit residual {fit.rms_kpa:.1f} kPa RMS")
+            detail = f"fit residual {fit.rms_kpa:.1f} kPa RMS"
+            if not fit_ok:
+                detail += (f", more than the {gate:.1f} kPa the sensor noise and this brake's "
+                           f"model error explain")
+            edge = self.faults.observe_application(app.t_end_ns, "MODEL_DOES_NOT_FIT", cd.id,
+                                                   not fit_ok, detail)
             if edge is not None:
                 self._edge(edge, out)
         self._decide_application(cd, report, fit is not None and fit_ok, leak is not None,

@@ -13,10 +13,16 @@ import json
 import math
 import os
 import tempfile
+from datetime import UTC, datetime
 from pathlib import Path
 
 from airbrake_diag.diagnostics.baseline import TABLE1, Baseline, table1_baseline
 from airbrake_diag.errors import CommissioningError, ConfigError
+
+
+def created_now() -> str:
+    """The time a baseline is made: ISO 8601 UTC, to the second (the shell's clock)."""
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def load_baseline(path: str | Path) -> Baseline:
