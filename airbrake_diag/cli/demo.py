@@ -36,7 +36,10 @@ DEMO_LOGS = (
 TRUCK_COMMISSION_LOG = "truck_longhose_commission.mcap"
 TRUCK_FAULT_LOG = "truck_longhose_pushrod57.mcap"
 TRUCK_STROKE_MM = 38.0
-GAP_S = 0.5
+#: Frame time between two played logs [s]: well under SENSOR_STALE's 0.5 s debounce. A gap
+#: equal to it leaves no margin: under load the daemon's quiet-bus tick can reach it before
+#: the next log's first frame (the demo test then saw SENSOR_STALE on a healthy chamber).
+GAP_S = 0.2
 #: ``--fast`` plays the logs this many times faster than real time.
 FAST_SPEED = 5.0
 
@@ -237,7 +240,7 @@ def _truck_part(out_dir: Path, commission_log: Path, fault_log: Path) -> None:
     against that baseline and, for comparison, on Table I alone."""
     from airbrake_diag.cli.replay import baseline_line, chamber_lines
     from airbrake_diag.diagnostics.commissioning import commission_frames
-    from airbrake_diag.io.baseline_file import save_baseline
+    from airbrake_diag.io.baseline_file import created_now, save_baseline
     from airbrake_diag.replay import open_frames, replay_file, vehicle_from_metadata
 
     print(f"\na truck that is not the bench ({commission_log.name}: a longer hose, a line "
@@ -247,7 +250,7 @@ def _truck_part(out_dir: Path, commission_log: Path, fault_log: Path) -> None:
     vehicle = dataclasses.replace(vehicle, baseline=None, baseline_path=None)
     baseline = commission_frames(vehicle, source.frames,
                                  {c.id: TRUCK_STROKE_MM for c in vehicle.chambers},
-                                 created_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                                 created_at=created_now(),
                                  software_version=__version__)
     path = out_dir / "truck_baseline.json"
     save_baseline(baseline, path)
