@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import queue
 import sys
 import threading
@@ -1067,6 +1068,7 @@ class Daemon:
         the residuals."""
         get = self._diag_in.get
         diag_now = 0
+        _nice_this_thread(DIAG_THREAD_NICE)
         try:
             while True:
                 try:
@@ -1515,6 +1517,25 @@ def edge_line(edge: FaultEdge) -> str:
     from airbrake_diag.io.diag_log import edge_text
 
     return "fault " + edge_text(edge)
+
+
+#: Niceness added to the diagnostics thread (Linux schedules threads apart): a whole vehicle's
+#: per-wheel fits, hundreds of ms of CPU at every release, then yield the core to the
+#: pipeline thread whose frames wait, instead of sharing it half and half.
+DIAG_THREAD_NICE = 10
+
+
+def _nice_this_thread(increment: int) -> bool:
+    """Lower the calling thread's scheduling priority by ``increment`` (Linux: a thread's
+    nice value is its own). False where the platform does not allow it (then nothing
+    changes: the daemon runs as before)."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid)
+                                                 + int(increment)))
+    except (AttributeError, OSError):
+        return False
+    return True
 
 
 def _describe(exc: BaseException) -> str:

@@ -7,7 +7,17 @@ target is met: it is a benchmark, not a test (``tests/test_bench_pipeline_smoke.
 it works, without timing asserts).
 
 Targets (issue): at a saturated 500 kbit/s bus, no frame dropped, and the 99th percentile of the
-frame-to-residual latency <= 5 ms.
+frame-to-residual latency <= 5 ms. Issue 10: the same for a whole vehicle's contract at its own
+rate, ``--vehicle configs/vehicle_tractor_trailer.toml`` (10 chambers on the packed contract,
+100 Hz: 401 frames/s), with the diagnostics fitting every wheel at every application (one full
+application every ``--period-s``, 3 s by default). ``--no-diagnostics`` leaves the
+diagnostics thread out, to see what it costs.
+
+Measured here (2 cores, pinned to one, 30 s): the tractor-trailer, 0 dropped, p99 3.1-3.3 ms
+(max 7.4-7.7 ms) at 69-71 % of the core. Before the daemon's diagnostics thread ran niced
+(``daemon.DIAG_THREAD_NICE``), the same run had p99 111-144 ms: the kernel shared the core
+half and half between the pipeline thread and the fits (which release the GIL in compiled
+code), so frames queued behind every release's fits; without the diagnostics p99 was 3.4 ms.
 
 The setup
 ---------
@@ -111,6 +121,9 @@ SEND_TICK_S = 0.0005
 COUNTER_MODULO = 251
 RATE_HZ = 1000.0
 SUPPLY_PSIG = 70.0
+#: --vehicle: one full application every this many seconds (a heavy stop-and-go duty: the
+#: committed snap_cycles_100 logs have one every 3.7 s).
+VEHICLE_PERIOD_S = 3.0
 #: The longest a run waits for the daemon to open the bus, and to process the last frame [s].
 OPEN_TIMEOUT_S = 10.0
 DRAIN_TIMEOUT_S = 60.0
@@ -156,6 +169,46 @@ def tile_frames(base: list[RawFrame], period_ns: int, n: int) -> list[RawFrame]:
                    for f in base[:n - len(out)])
         k += 1
     return out
+
+
+class VehicleFrameSource:
+    """A whole vehicle's frames (its own contract, e.g. the tractor-trailer's packed 100 Hz
+    frames) for runs of any length: the vehicle simulator's full applications from
+    :data:`SUPPLY_PSIG` every ``period_s`` [s], simulated as long as the run (no tiling: the
+    relays' reservoirs and the counters run on as on a truck), with the sensor noise of
+    ``bench_vehicle.py``. Every application is fitted on every wheel by the diagnostics, so
+    the period sets their load."""
+
+    def __init__(self, vehicle: VehicleConfig, period_s: float) -> None:
+        self.vehicle = vehicle
+        self.period_s = float(period_s)
+        self._frames: list[RawFrame] = []
+        self.simulate_s = 0.0
+
+    def frames(self, n: int) -> list[RawFrame]:
+        from airbrake_diag.sim.sensors import SensorSpec
+        from airbrake_diag.sim.vehicle_sim import simulate_vehicle
+
+        cycles = 1
+        while len(self._frames) < n:
+            t0 = time.perf_counter()
+            inputs = periodic(self.vehicle.model, SUPPLY_PSIG, RATE_HZ,
+                              period_s=self.period_s, cycles=cycles)
+            self._frames = simulate_vehicle(self.vehicle, inputs, seed=7,
+                                            sensor=SensorSpec(noise_std=0.5, quantum=0.1)
+                                            ).bus.frames
+            self.simulate_s += time.perf_counter() - t0
+            per_cycle = len(self._frames) / cycles
+            cycles = max(cycles + 1, math.ceil(n / per_cycle) + 1)
+        return self._frames[:n]
+
+    def rate(self) -> float:
+        """The contract's frame rate [frames/s], from one simulated application."""
+        self.frames(2)
+        if len(self._frames) < 2:
+            raise ValueError("the vehicle's simulation gave fewer than two frames")
+        f = self._frames
+        return (len(f) - 1) / ((f[-1].t_ns - f[0].t_ns) * 1e-9)
 
 
 class FrameSource:
@@ -258,7 +311,7 @@ class Sender(threading.Thread):
 def run_live(vehicle: VehicleConfig, rate: float, seconds: float, *,
              source: FrameSource | None = None, switch_interval_s: float = SWITCH_INTERVAL_S,
              queue_frames: int | None = None, bus_delay: bool = True,
-             directory: str | Path | None = None) -> dict[str, Any]:
+             directory: str | Path | None = None, diagnostics: bool = True) -> dict[str, Any]:
     """One run: the daemon fed ``rate`` frames/s for ``seconds`` s; every figure of it."""
     source = source or FrameSource(vehicle)
     n = max(1, int(round(rate * seconds)))
@@ -281,7 +334,8 @@ def run_live(vehicle: VehicleConfig, rate: float, seconds: float, *,
             return _StampedBus(bus, send_ns, waits_ns) if bus_delay else bus
 
         daemon = Daemon(v, open_log, bus_factory=factory, events=None,
-                        notifier=SystemdNotifier(address=""), queue_frames=queue_frames)
+                        notifier=SystemdNotifier(address=""), queue_frames=queue_frames,
+                        diagnostics=diagnostics)
         latency = LatencyWindow(max(n, LATENCY_WINDOW_FRAMES))
         daemon.stats.latency = latency  # every frame of the run, not only the last 65,536
         stats = daemon.stats
@@ -408,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="bench_live.py", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="The daemon on python-can's virtual bus at a saturated 500 kbit/s frame "
                     "rate: drops and frame-to-residual latency percentiles.")
-    ap.add_argument("--rate", type=float, default=DEFAULT_RATE,
+    ap.add_argument("--rate", type=float, default=None,
                     help=f"frames per second sent (default {DEFAULT_RATE:g}: a saturated "
                          f"500 kbit/s bus carries {SATURATED_RATE:.0f} extended 8-byte frames/s)")
     ap.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
@@ -421,6 +475,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--switch-interval", type=float, default=SWITCH_INTERVAL_S,
                     help=f"sys.setswitchinterval during a run [s] (default {SWITCH_INTERVAL_S:g},"
                          f" as `airbrake-diag run`)")
+    ap.add_argument("--vehicle", type=Path, default=None,
+                    help="a whole-vehicle config (e.g. configs/vehicle_tractor_trailer.toml): "
+                         "its own contract's frames at its own rate (--rate ignored unless "
+                         "given), full applications every --period-s")
+    ap.add_argument("--period-s", type=float, default=VEHICLE_PERIOD_S,
+                    help=f"with --vehicle: one full application every this many seconds "
+                         f"(default {VEHICLE_PERIOD_S:g})")
+    ap.add_argument("--no-diagnostics", action="store_true",
+                    help="run the daemon without its diagnostics thread (the pipeline, the "
+                         "residuals and the log only): what the diagnostics cost the latency")
     ap.add_argument("--queue-frames", type=int, default=None,
                     help="the daemon's frame queue (default from the vehicle config)")
     ap.add_argument("--no-bus-delay", action="store_true",
@@ -438,13 +502,18 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[str, Any]:
     """Run the benchmark; prints as it goes and returns every figure."""
     if args.quick:
-        args.rate, args.seconds = 500.0, 1.0
-        args.sweep_seconds = 1.0
+        args.seconds = args.sweep_seconds = 1.0
+        if args.vehicle is None:
+            args.rate = 500.0
     sweep_seconds = args.sweep_seconds if args.sweep_seconds is not None else args.seconds
     report: dict[str, Any] = {"options": vars(args).copy()}
     core, before = (None, None) if args.no_pin else pin_to_one_core(args.cpu)
     try:
-        vehicle = load_vehicle(None)
+        vehicle = load_vehicle(args.vehicle)
+        whole = args.vehicle is not None
+        source = VehicleFrameSource(vehicle, args.period_s) if whole else FrameSource(vehicle)
+        if args.rate is None:
+            args.rate = source.rate() if whole else DEFAULT_RATE
         load0 = loadavg()
         report["meta"] = {
             "python": platform.python_version(), "python_can": can.__version__,
@@ -467,15 +536,21 @@ def run(args: argparse.Namespace, out: Callable[[str], None] = print) -> dict[st
         t0 = time.perf_counter()
         warm_up(vehicle)
         report["jit_s"] = time.perf_counter() - t0
-        source = FrameSource(vehicle)
         opts = {"source": source, "switch_interval_s": args.switch_interval,
-                "queue_frames": args.queue_frames, "bus_delay": not args.no_bus_delay}
+                "queue_frames": args.queue_frames, "bus_delay": not args.no_bus_delay,
+                "diagnostics": not args.no_diagnostics}
         out(f"  warm-up (excluded): model kernels {report['jit_s']:.2f} s wall")
 
         main_run = run_live(vehicle, args.rate, args.seconds, **opts)
         report["run"] = main_run
-        out(f"  frames: simulator periodic_{SUPPLY_PSIG:g} stretch, repeated "
-            f"(simulated in {source.simulate_s:.1f} s, excluded)")
+        if whole:
+            out(f"  frames: the vehicle simulator's {len(vehicle.chambers)} chambers on its "
+                f"{vehicle.contract} contract at {args.rate:.0f} frames/s, a full application "
+                f"from {SUPPLY_PSIG:g} psig every {args.period_s:g} s (simulated in "
+                f"{source.simulate_s:.1f} s, excluded)")
+        else:
+            out(f"  frames: simulator periodic_{SUPPLY_PSIG:g} stretch, repeated "
+                f"(simulated in {source.simulate_s:.1f} s, excluded)")
         print_run(main_run, out)
 
         if args.sweep:

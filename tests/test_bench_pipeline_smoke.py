@@ -155,3 +155,19 @@ def test_live_bench_main_quick_with_sweep(bench_live, tmp_path, capsys):
     assert [row["rate_offered"] for row in data["sweep"]] == [500, 250]
     assert data["sweep"][1]["sent"] == data["sweep"][1]["processed"] == 250
     assert set(data["verdicts"]) >= {"dropped", "p99", "sweep_pass_rates"}
+
+
+def test_live_bench_whole_vehicle_quick(bench_live, tmp_path, capsys):
+    """--vehicle: the tractor-trailer's own packed frames at the contract's rate (about
+    400 frames/s), every frame through the daemon with its diagnostics, none lost."""
+    out_file = tmp_path / "live.json"
+    config = Path(__file__).resolve().parents[1] / "configs" / "vehicle_tractor_trailer.toml"
+    assert bench_live.main(["--quick", "--vehicle", str(config), "--period-s", "1",
+                            "--json", str(out_file)]) == 0
+    printed = capsys.readouterr().out
+    assert "10 chambers on its packed contract" in printed
+    run = json.loads(out_file.read_text())["run"]
+    assert 395 <= run["rate_offered"] <= 405
+    assert run["sent"] == run["processed"] == run["frames_in_log"]
+    assert run["dropped"] == 0 and run["lost_counted_by_pipeline"] == 0
+    assert run["failure"] is None and run["pipeline_errors"] == 0
