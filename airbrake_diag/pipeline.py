@@ -171,7 +171,15 @@ def feed_arrays(slices: list) -> tuple:
     """The feed of consecutive :class:`FeedSlice` s of one chamber as arrays: (t [s], valve
     supply [Pa abs], exhausting 0/1, inlet lift [m], exhaust lift [m], pilot pressure
     [Pa abs], the valve outputs' pressures [Pa abs] (n, n_out), the supply input [Pa abs]),
-    as ``transient_fit.FeedTransientModel`` takes them."""
+    as ``transient_fit.FeedTransientModel`` takes them.
+
+    A feed denser than :data:`FEED_RECORD_S` (the model records it at every chamber frame
+    too, 1 ms apart at 1 kHz) is thinned to rows at least that far apart (and the last): the
+    fit integrates one step per row, so at 1 kHz it would take twice the 100 Hz steps for
+    the same window (the wheel's model still reproduces the lockstep to 0.5 kPa RMS,
+    ``tests/test_vehicle_diagnosis.py``). A 100 Hz feed (rows 2 ms apart, plus one at each
+    frame, where the inputs' slope changes) is kept whole: thinned, it reproduced the
+    lockstep to 1.1 kPa RMS instead of 0.5."""
     parts = []
     for sl in slices:
         v = sl.valve
@@ -186,7 +194,27 @@ def feed_arrays(slices: list) -> tuple:
                               rec.p_pa[a:b][:, sl.outputs], rec.supply_pa[a:b, 0]))
     if not parts:
         raise ValueError("no feed in these slices")
-    return tuple(np.concatenate([p[k] for p in parts]) for k in range(8))
+    arrays = [np.concatenate([p[k] for p in parts]) for k in range(8)]
+    keep = _spaced(arrays[0], FEED_RECORD_S * 0.999)   # the clock's round-off: 0.2 us
+    if keep is None:
+        return tuple(arrays)
+    return tuple(a[keep] for a in arrays)
+
+
+def _spaced(t: np.ndarray, spacing: float) -> np.ndarray | None:
+    """Indices of the rows of ``t`` (increasing) at least ``spacing`` apart, greedily from
+    the first, with the last row always kept; None (every row) when most rows are nearly
+    that far apart already (median spacing above 3/4 of it)."""
+    if len(t) < 3 or float(np.median(np.diff(t))) >= 0.75 * spacing:
+        return None
+    keep = [0]
+    last = t[0]
+    for i in range(1, len(t) - 1):
+        if t[i] - last >= spacing:
+            keep.append(i)
+            last = t[i]
+    keep.append(len(t) - 1)
+    return np.asarray(keep)
 
 
 def vehicle_diagnosis_model(vehicle: VehicleConfig, t0_s: float = 0.0,

@@ -14,7 +14,12 @@ from airbrake_diag.diagnostics.commissioning import commission_frames
 from airbrake_diag.diagnostics.engine import Diagnostics
 from airbrake_diag.diagnostics.transient_fit import FeedTransientModel
 from airbrake_diag.model.vehicle_model import VehicleModel, load_topology
-from airbrake_diag.pipeline import Pipeline, feed_arrays, vehicle_diagnosis_model
+from airbrake_diag.pipeline import (
+    FEED_RECORD_S,
+    Pipeline,
+    feed_arrays,
+    vehicle_diagnosis_model,
+)
 from airbrake_diag.records import ChamberEstimate
 from airbrake_diag.sim.scenarios import build_scenario
 from airbrake_diag.sim.vehicle_sim import simulate_vehicle
@@ -97,15 +102,21 @@ def test_the_relays_reservoirs_start_charged_to_the_supply(tractor):
     assert peak > 500.0
 
 
-def test_a_wheels_own_model_from_its_feed_reproduces_the_lockstep(tractor):
+@pytest.mark.parametrize("rate_hz", [100.0, 1000.0])
+def test_a_wheels_own_model_from_its_feed_reproduces_the_lockstep(tractor, rate_hz):
     """The per-wheel fit's model (the wheel's hose from its relay's junction, the relay's
     piston and reservoir, its siblings as recorded) is the lockstep vehicle's, element by
-    element: with the lockstep's own values it gives the lockstep's pressure."""
+    element: with the lockstep's own values it gives the lockstep's pressure. At 1 kHz the
+    feed is thinned to the 100 Hz feed's 2 ms spacing (the fit's cost per run halves) and
+    still reproduces it."""
+    tractor = dataclasses.replace(tractor, timing=dataclasses.replace(
+        tractor.timing, packed_rate_hz=rate_hz))
     frames = simulate_vehicle(tractor, "snap_100", seed=1).bus.frames
     _, est = _estimates(tractor, frames)
     cid = "drive2_right"
     mine = [e for e in est if e.chamber_id == cid and e.feed is not None]
     feed = feed_arrays([e.feed for e in mine])
+    assert np.median(np.diff(feed[0])) >= FEED_RECORD_S * 0.999
     t = np.array([e.t_ns * 1e-9 for e in mine])
     pred = np.array([e.predicted_kpa for e in mine])
     c = next(c for c in tractor.chambers if c.id == cid)
