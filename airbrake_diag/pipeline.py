@@ -180,21 +180,35 @@ def feed_arrays(slices: list) -> tuple:
     ``tests/test_vehicle_diagnosis.py``). A 100 Hz feed (rows 2 ms apart, plus one at each
     frame, where the inputs' slope changes) is kept whole: thinned, it reproduced the
     lockstep to 1.1 kPa RMS instead of 0.5."""
-    parts = []
-    for sl in slices:
-        v = sl.valve
-        for rec in sl.records:
-            rt = rec.t_s
-            a = int(np.searchsorted(rt, sl.t_from_s, side="right"))
-            b = int(np.searchsorted(rt, sl.t_to_s + 1e-12, side="right"))
-            if b > a:
-                parts.append((rt[a:b], rec.supply_pa[a:b, v],
-                              (rec.phase[a:b, v] == 2.0).astype(np.float64),
-                              rec.lift_in[a:b, v], rec.lift_ex[a:b, v], rec.ctrl_pa[a:b, v],
-                              rec.p_pa[a:b][:, sl.outputs], rec.supply_pa[a:b, 0]))
-    if not parts:
+    if not slices:
         raise ValueError("no feed in these slices")
-    arrays = [np.concatenate([p[k] for p in parts]) for k in range(8)]
+    v = slices[0].valve
+    outs = slices[0].outputs
+    if any(sl.valve != v for sl in slices):
+        raise ValueError("feed slices of different valves")
+    # the records the slices share, each once, in time order (consecutive spans of the model)
+    unique: dict[int, object] = {}
+    for sl in slices:
+        for rec in sl.records:
+            unique.setdefault(id(rec), rec)
+    recs = sorted(unique.values(), key=lambda r: r.t_s[0])
+    t = np.concatenate([r.t_s for r in recs])
+    # the rows inside any slice's (t_from, t_to]: a +1/-1 mark at each slice's bounds
+    a = np.searchsorted(t, [sl.t_from_s for sl in slices], side="right")
+    b = np.searchsorted(t, [sl.t_to_s + 1e-12 for sl in slices], side="right")
+    mark = np.zeros(len(t) + 1, dtype=np.int64)
+    np.add.at(mark, a, 1)
+    np.add.at(mark, b, -1)
+    rows = np.cumsum(mark[:-1]) > 0
+    if not rows.any():
+        raise ValueError("no feed in these slices")
+    def column(name: str, col) -> np.ndarray:
+        return np.concatenate([getattr(r, name) for r in recs])[rows][:, col]
+
+    arrays = [t[rows], column("supply_pa", v),
+              (column("phase", v) == 2.0).astype(np.float64), column("lift_in", v),
+              column("lift_ex", v), column("ctrl_pa", v), column("p_pa", outs),
+              column("supply_pa", 0)]
     keep = _spaced(arrays[0], FEED_RECORD_S * 0.999)   # the clock's round-off: 0.2 us
     if keep is None:
         return tuple(arrays)

@@ -189,3 +189,35 @@ def test_a_relay_wheel_the_model_does_not_explain_is_said_so(log, mismatched):
         assert "lockstep model residual" in f["detail"] and "kPa RMS" in f["detail"]
         rms = float(f["detail"].split("residual ", 1)[1].split(" kPa", 1)[0])
         assert rms > 100.0, f["detail"]
+
+
+def _feed_arrays_slice_by_slice(slices) -> tuple:
+    """The plain definition of ``feed_arrays`` before thinning: every slice's rows of every
+    record it names, in order (the reference for the vectorised one)."""
+    parts = []
+    for sl in slices:
+        v = sl.valve
+        for rec in sl.records:
+            rt = rec.t_s
+            a = int(np.searchsorted(rt, sl.t_from_s, side="right"))
+            b = int(np.searchsorted(rt, sl.t_to_s + 1e-12, side="right"))
+            if b > a:
+                parts.append((rt[a:b], rec.supply_pa[a:b, v],
+                              (rec.phase[a:b, v] == 2.0).astype(np.float64),
+                              rec.lift_in[a:b, v], rec.lift_ex[a:b, v], rec.ctrl_pa[a:b, v],
+                              rec.p_pa[a:b][:, sl.outputs], rec.supply_pa[a:b, 0]))
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(8))
+
+
+def test_feed_arrays_are_every_slices_rows_once(tractor):
+    """The feed of a run of slices holds each slice's rows exactly once, as the
+    slice-by-slice definition, with a gap where frames had no feed (100 Hz: not thinned)."""
+    frames = simulate_vehicle(tractor, "snap_100", seed=1).bus.frames
+    _, est = _estimates(tractor, frames)
+    slices = [e.feed for e in est if e.chamber_id == "drive1_left" and e.feed is not None]
+    for run in (slices[:300], slices[:120] + slices[150:300]):
+        got = feed_arrays(run)
+        want = _feed_arrays_slice_by_slice(run)
+        assert np.all(np.diff(got[0]) > 0.0)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, w)

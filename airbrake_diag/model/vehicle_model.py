@@ -476,6 +476,7 @@ class VehicleModel:
         n_ch = len(topology.chambers)
         n_rel = len(topology.relays)
         self.chamber_ids = tuple(c.id for c in topology.chambers)
+        self._index = {cid: k for k, cid in enumerate(self.chamber_ids)}
         self.relay_ids = tuple(r.id for r in topology.relays)
         # valves: 0 treadle primary, [secondary follower], relays
         valve_names = ["treadle_primary"] + (["treadle_secondary"] if sec else [])
@@ -726,8 +727,8 @@ class VehicleModel:
     # -------------------------------------------------------------- read-outs
     def _chamber_index(self, chamber_id: str) -> int:
         try:
-            return self.chamber_ids.index(chamber_id)
-        except ValueError:
+            return self._index[chamber_id]
+        except KeyError:
             raise ConfigError(f"no chamber {chamber_id!r}; chambers: "
                               f"{', '.join(self.chamber_ids)}") from None
 
