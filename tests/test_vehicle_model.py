@@ -452,3 +452,27 @@ def test_the_kernel_benchmark_runs_and_prints_its_table(capsys):
     assert [int(r[0]) for r in rows] == [1, 4]
     assert all(float(r[4]) < 1.0 for r in rows)  # kernel and C end states agree [Pa]
     assert "worst kernel/C ratio" in out
+
+
+def test_a_control_lines_delay_is_time_not_steps_when_frames_fall_between_steps():
+    """Frames between the model's dt grid (the pipeline integrates to every frame: 0.1, 0.11
+    and 0.12 ms after each input sample) end on partial RK4 steps. The trailer relay's
+    transport delay must still be its time: the trailer's chambers advanced through such
+    frames follow those advanced in whole steps, the same inputs held. (Counted per step, the
+    delay shrank by a sixth at 1 kHz and the trailer ran ahead of itself on the rise.)"""
+    topo = load_topology(CONFIGS / "vehicle_tractor_trailer.toml")
+    inp = build_scenario("snap_100", topo.model, rate_hz=1000.0)
+    whole = VehicleModel(topo, t0_s=float(inp.t_s[0]), supply_pa=float(inp.supply_pa[0]))
+    split = VehicleModel(topo, t0_s=float(inp.t_s[0]), supply_pa=float(inp.supply_pa[0]))
+    trailer = [c for c in whole.chamber_ids if c.startswith("trailer")]
+    worst = 0.0
+    for i in range(1, len(inp.t_s)):
+        held = (inp.pedal_force_n[i - 1], inp.plunger_m[i - 1], inp.supply_pa[i - 1])
+        t0, t1 = float(inp.t_s[i - 1]), float(inp.t_s[i])
+        for m in (whole, split):
+            m.set_inputs(*held)
+        whole.advance_to(t1)
+        for frac in (0.1, 0.11, 0.12, 1.0):     # frames inside the period, then the sample
+            split.advance_to(t0 + frac * (t1 - t0))
+        worst = max(worst, max(abs(whole.chamber_pa(c) - split.chamber_pa(c)) for c in trailer))
+    assert worst < 1e3, worst      # [Pa]: RK4 over other step lengths, not another delay

@@ -54,9 +54,10 @@ Numerics (as in the bench kernel, see its docstring): (4.65) in conservative mas
 the chamber air mass as the RK4 variable, the isentropic temperature reference of each volume
 fixed over a step from its valve's phase at the start of the step, every stage clamped to the
 physically reachable interval [min(P_atm, P), max(P_supply, P)], inputs held over a step.
-A relay's control pressure is the control-line pressure ``K_DELAY`` whole steps earlier,
-constant over a step (a transport delay counted in RK4 steps: exact when the steps are whole
-dt, which :func:`advance` takes except for the remainder that lands on a requested time).
+A relay's control pressure is the control-line pressure ``K_DELAY`` dt earlier, constant over
+a step: a transport delay kept on the dt grid of integrated time, so the remainder step that
+lands on a requested time (a frame's) adds to the history only with the other remainders,
+one entry per whole dt (:func:`rk4_step`); the delay is exact to within one dt.
 """
 
 from __future__ import annotations
@@ -109,9 +110,10 @@ VALVE_COLUMNS = (
 N_KCOL = len(VALVE_COLUMNS)
 VALVE_TREADLE, VALVE_FOLLOWER, VALVE_RELAY = 0, 1, 2
 
-#: Discrete state ``disc``: x_pe reference of (4.17) [m], history head, then one phase per valve,
+#: Discrete state ``disc``: x_pe reference of (4.17) [m], history head, the time [s] integrated
+#: since the history's last entry (partial steps add up to one), then one phase per valve,
 #: then one junction pressure [Pa abs] per valve (the warm start of the next step's root).
-D_XPE, D_HEAD, D_PHASE0 = 0, 1, 2
+D_XPE, D_HEAD, D_ACC, D_PHASE0 = 0, 1, 2, 3
 
 #: Rows of the per-volume flow diagnostics ``vflow`` [kg/s], RK4-weighted step means.
 F_IN, F_EX, F_LEAK = 0, 1, 2
@@ -472,8 +474,15 @@ N_WORK_K = 14
 
 @_jit_inline
 def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, out_idx,
-             vflow, kflow, wv, wk):
+             vflow, kflow, wv, wk, dt_grid):
     """Advance the vehicle in place by one classical RK4 step of ``dt`` [s], inputs held.
+
+    The control lines' history takes an entry each time the integrated time completes a step
+    of ``dt_grid`` [s] (the model's dt; ``dt`` <= it): a whole step adds one, partial steps
+    (a frame between grid steps) add one when they sum to a whole, so a delay of ``K_DELAY``
+    entries is that many dt of time whatever the frame times. (Counting every partial step as
+    an entry shortened it: frames 0.1, 0.11 and 0.12 ms after each input sample, as the
+    simulator's, made 12 entries per ms at 1 kHz, a 20 ms delay 16.7 ms.)
 
     ``p`` volume pressures, ``p_res`` valve reservoir pressures [Pa abs], ``disc`` discrete
     state (``D_*``), ``hist`` control-line history (n_valve, L). ``vflow`` (3, n_vol) and
@@ -605,11 +614,16 @@ def rk4_step(p, p_res, disc, hist, f_p, x_p, p_sup, dt, prm, vp, kp, out_ptr, ou
             disc[D_XPE] = x_p
     for v in range(n_k):
         disc[D_PHASE0 + n_k + v] = wk[4, v]
-    head = (head + 1) % L
-    disc[D_HEAD] = head
-    for v in range(n_k):
-        if kp[v, K_KIND] == VALVE_RELAY:
-            hist[v, head] = p[int(kp[v, K_CTRL])]
+    acc_t = disc[D_ACC] + dt
+    if acc_t >= dt_grid * (1.0 - 1e-9):
+        disc[D_ACC] = acc_t - dt_grid
+        head = (head + 1) % L
+        disc[D_HEAD] = head
+        for v in range(n_k):
+            if kp[v, K_KIND] == VALVE_RELAY:
+                hist[v, head] = p[int(kp[v, K_CTRL])]
+    else:
+        disc[D_ACC] = acc_t
 
 
 @_jit
@@ -665,7 +679,8 @@ def advance_ramp(p, p_res, disc, hist, f0, f1, x0, x1, ps0, ps1, t_span, dt, prm
             h = rem
         w = (tau + 0.5 * h) / t_span
         rk4_step(p, p_res, disc, hist, f0 + w * (f1 - f0), x0 + w * (x1 - x0),
-                 ps0 + w * (ps1 - ps0), h, prm, vp, kp, out_ptr, out_idx, vflow, kflow, wv, wk)
+                 ps0 + w * (ps1 - ps0), h, prm, vp, kp, out_ptr, out_idx, vflow, kflow, wv, wk,
+                 dt)
         tau += h
         for o in range(n_vol):
             mass[0, o] += vflow[F_IN, o] * h
@@ -880,7 +895,7 @@ def simulate_feed(p_init, t_s, ps_pa, exhaust, lift_in, lift_ex, ctrl, p_out, p_
 
 
 __all__ = [
-    "D_HEAD", "D_PHASE0", "D_XPE", "K_ACHG", "K_AFAC", "K_APIST", "K_CRACK", "K_CTRL",
+    "D_ACC", "D_HEAD", "D_PHASE0", "D_XPE", "K_ACHG", "K_AFAC", "K_APIST", "K_CRACK", "K_CTRL",
     "K_DELAY", "K_FEX", "K_FOFF", "K_KAPP", "K_KEX", "K_KIND", "K_LEX", "K_LIN", "K_REX",
     "K_RIN", "K_VRES", "K_XST", "N_KCOL", "N_VCOL", "PHASE_HOLD", "VALVE_COLUMNS",
     "VALVE_FOLLOWER", "VALVE_RELAY", "VALVE_TREADLE", "VOLUME_CHAMBER", "VOLUME_COLUMNS",
