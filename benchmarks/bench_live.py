@@ -14,7 +14,7 @@ application every ``--period-s``, 3 s by default). ``--no-diagnostics`` leaves t
 diagnostics thread out, to see what it costs.
 
 Measured here (2 cores, pinned to one, 30 s): the tractor-trailer, 0 dropped, p99 3.1-3.3 ms
-(max 7.4-7.7 ms) at 69-71 % of the core. Before the daemon's diagnostics thread ran niced
+(max 6.9-7.7 ms) at 64-71 % of the core. Before the daemon's diagnostics thread ran niced
 (``daemon.DIAG_THREAD_NICE``), the same run had p99 111-144 ms: the kernel shared the core
 half and half between the pipeline thread and the fits (which release the GIL in compiled
 code), so frames queued behind every release's fits; without the diagnostics p99 was 3.4 ms.
