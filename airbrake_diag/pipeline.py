@@ -202,17 +202,16 @@ def feed_arrays(slices: list) -> tuple:
     rows = np.cumsum(mark[:-1]) > 0
     if not rows.any():
         raise ValueError("no feed in these slices")
-    def column(name: str, col) -> np.ndarray:
-        return np.concatenate([getattr(r, name) for r in recs])[rows][:, col]
-
-    arrays = [t[rows], column("supply_pa", v),
-              (column("phase", v) == 2.0).astype(np.float64), column("lift_in", v),
-              column("lift_ex", v), column("ctrl_pa", v), column("p_pa", outs),
-              column("supply_pa", 0)]
+    cat = {name: np.concatenate([getattr(r, name) for r in recs])[rows]
+           for name in ("supply_pa", "phase", "lift_in", "lift_ex", "ctrl_pa", "p_pa")}
+    arrays = [t[rows], cat["supply_pa"][:, v],
+              (cat["phase"][:, v] == 2.0).astype(np.float64), cat["lift_in"][:, v],
+              cat["lift_ex"][:, v], cat["ctrl_pa"][:, v], cat["p_pa"][:, outs],
+              cat["supply_pa"][:, 0]]
     keep = _spaced(arrays[0], FEED_RECORD_S * 0.999)   # the clock's round-off: 0.2 us
     if keep is None:
         return tuple(arrays)
-    return tuple(a[keep] for a in arrays)
+    return tuple(col[keep] for col in arrays)
 
 
 def _spaced(t: np.ndarray, spacing: float) -> np.ndarray | None:
