@@ -183,30 +183,30 @@ class VehicleFrameSource:
         self.vehicle = vehicle
         self.period_s = float(period_s)
         self._frames: list[RawFrame] = []
+        self._cycles = 0
         self.simulate_s = 0.0
 
     def frames(self, n: int) -> list[RawFrame]:
         from airbrake_diag.sim.sensors import SensorSpec
         from airbrake_diag.sim.vehicle_sim import simulate_vehicle
 
-        cycles = 1
         while len(self._frames) < n:
+            # one application first (enough for rate()), then as many as the run needs
+            cycles = (1 if not self._frames else
+                      max(self._cycles + 1, math.ceil(n * self._cycles / len(self._frames)) + 1))
             t0 = time.perf_counter()
             inputs = periodic(self.vehicle.model, SUPPLY_PSIG, RATE_HZ,
                               period_s=self.period_s, cycles=cycles)
             self._frames = simulate_vehicle(self.vehicle, inputs, seed=7,
                                             sensor=SensorSpec(noise_std=0.5, quantum=0.1)
                                             ).bus.frames
+            self._cycles = cycles
             self.simulate_s += time.perf_counter() - t0
-            per_cycle = len(self._frames) / cycles
-            cycles = max(cycles + 1, math.ceil(n / per_cycle) + 1)
         return self._frames[:n]
 
     def rate(self) -> float:
         """The contract's frame rate [frames/s], from one simulated application."""
         self.frames(2)
-        if len(self._frames) < 2:
-            raise ValueError("the vehicle's simulation gave fewer than two frames")
         f = self._frames
         return (len(f) - 1) / ((f[-1].t_ns - f[0].t_ns) * 1e-9)
 
