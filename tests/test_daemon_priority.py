@@ -9,6 +9,7 @@ import os
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -54,7 +55,7 @@ def test_the_daemons_diagnostics_thread_is_niced(tmp_path):
             out = {}
             for th in threading.enumerate():
                 if th.name in ("airbrake-diag", "airbrake-pipeline") and th.native_id:
-                    stat = open(f"/proc/self/task/{th.native_id}/stat").read()
+                    stat = Path(f"/proc/self/task/{th.native_id}/stat").read_text()
                     out[th.name] = int(stat.rsplit(")", 1)[1].split()[16])   # field 19
             return out
 
